@@ -1,0 +1,53 @@
+# isobath — the targets are the interface.
+PY      ?= python3
+VENV    := .venv
+VPY     := $(VENV)/bin/python
+STAMP   := $(VENV)/.installed
+PLANNER ?= mcts-tr
+STEPS   ?= 100
+SEED    ?= 0
+CLOCK   ?= lockstep
+OUT     ?=
+
+.PHONY: setup mission test unit contract integration bench lint terrain clean help
+
+help:
+	@echo "make mission   set up and run a simulated mission (PLANNER=$(PLANNER) STEPS=$(STEPS) SEED=$(SEED) CLOCK=$(CLOCK))"
+	@echo "make test      set up and run every test (unit, contract, integration)"
+	@echo "make bench     run the benchmarks and print their figures"
+	@echo "make lint      ruff"
+
+$(STAMP): pyproject.toml
+	test -x $(VPY) || $(PY) -m venv $(VENV)
+	$(VPY) -m pip install --quiet --upgrade pip
+	$(VPY) -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+mission: $(STAMP)
+	$(VENV)/bin/isobath mission --planner $(PLANNER) --steps $(STEPS) --seed $(SEED) --clock $(CLOCK) $(if $(OUT),--out $(OUT),)
+
+test: $(STAMP)
+	$(VPY) -m pytest -q tests
+
+unit: $(STAMP)
+	$(VPY) -m pytest -q tests/unit
+
+contract: $(STAMP)
+	$(VPY) -m pytest -q tests/contract
+
+integration: $(STAMP)
+	$(VPY) -m pytest -q tests/integration
+
+bench: $(STAMP)
+	$(VPY) -m bench
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check proto common services sim isobath tests bench
+
+terrain: $(STAMP)
+	$(VPY) -m sim.claytor --out configs/claytor_terrain.npz
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

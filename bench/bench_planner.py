@@ -1,0 +1,191 @@
+"""Planner benchmark: epoch wall time, MCTS iterations/s, value vs the exhaustive optimum.
+
+    python -m bench.bench_planner [--quick]
+
+Uses `CoverageObjective`, a cheap deterministic stand-in for the GP path reward with
+diminishing returns (it is NOT in the shipped code path; tests import it from here). The
+lead swaps in the real objective later: anything with `path_value(points, prefix)`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from common.area import Area
+from services.planner.core import Budget, State, make_planner
+
+# The default lake-like test area: a non-convex polygon (a bay to the south-east), metres.
+BENCH_POLYGON = [[0.0, 0.0], [0.0, 420.0], [180.0, 420.0], [180.0, 300.0], [330.0, 300.0],
+                 [330.0, 60.0], [240.0, 0.0]]
+
+
+def default_interest(north: NDArray[np.float64], east: NDArray[np.float64]) -> NDArray:
+    """A band of high interest along a wavy curve (a stand-in isobath), plus a low floor."""
+    curve = 170.0 + 60.0 * np.sin(east / 90.0)
+    return 0.05 + np.exp(-0.5 * ((north - curve) / 35.0) ** 2)
+
+
+class CoverageObjective:
+    """Coverage reward over a grid of interest weights (a stand-in for the GP objective).
+
+    Grid cells (spacing m, over the area's bbox; cells outside the area weigh 0) carry a
+    weight. A path point covers the cells within `radius` of the cell it falls in; a cell
+    pays its weight once, the first time it is covered by the path, unless it is already
+    covered by `prefix` points or by `visit`-ed (executed) points. Deterministic; the value
+    of a path is additive over its points in order (J(A + B) = J(A) + J(B | A)).
+    """
+
+    def __init__(self, area: Area, spacing: float = 10.0, radius: float = 25.0,
+                 interest: Callable[[NDArray, NDArray], NDArray] = default_interest) -> None:
+        north, east, mask = area.grid(spacing)
+        nn, ee = np.meshgrid(north, east, indexing="ij")
+        self.n0, self.e0 = float(north[0]), float(east[0])
+        self.spacing = float(spacing)
+        self.shape = nn.shape
+        self.weights = (interest(nn, ee) * mask).ravel().astype(float)
+        r = int(math.ceil(radius / spacing))
+        di, dj = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
+        keep = (di**2 + dj**2) * spacing**2 <= radius**2
+        self._di, self._dj = di[keep], dj[keep]
+        self.visited = np.zeros(self.weights.shape, dtype=bool)
+
+    def cells(self, points: NDArray[np.float64]) -> NDArray[np.intp]:
+        """Flat indices of the cells covered by points (m, 2) (north, east), 1-D."""
+        pts = np.atleast_2d(np.asarray(points, dtype=float))
+        i = np.rint((pts[:, 0:1] - self.n0) / self.spacing).astype(np.intp) + self._di
+        j = np.rint((pts[:, 1:2] - self.e0) / self.spacing).astype(np.intp) + self._dj
+        ok = (i >= 0) & (i < self.shape[0]) & (j >= 0) & (j < self.shape[1])
+        return (i * self.shape[1] + j)[ok]
+
+    def path_value(self, points: NDArray[np.float64],
+                   prefix: NDArray[np.float64] | None = None) -> float:
+        # each cell pays once, so J is the weight of the newly covered union of cells
+        pts = np.asarray(points, dtype=float)
+        if len(pts) == 0:
+            return 0.0
+        new = np.zeros(self.weights.shape, dtype=bool)
+        new[self.cells(pts)] = True
+        new &= ~self.visited
+        if prefix is not None and len(prefix):
+            new[self.cells(prefix)] = False
+        return float(self.weights[new].sum())
+
+    def visit(self, points: NDArray[np.float64]) -> None:
+        """Mark executed points' cells as covered (their reward is realized)."""
+        self.visited[self.cells(points)] = True
+
+
+def random_states(area: Area, count: int, rng: np.random.Generator,
+                  margin: float = 0.0) -> list[State]:
+    """Random states inside the area (uniform position, uniform heading)."""
+    n0, e0, n1, e1 = area.bbox
+    out: list[State] = []
+    while len(out) < count:
+        p = rng.uniform([n0, e0], [n1, e1])
+        if area.contains(p) and all(area.contains(p + margin * np.array(d))
+                                    for d in ((1, 0), (-1, 0), (0, 1), (0, -1))):
+            out.append(State(float(rng.uniform(-math.pi, math.pi)), float(p[0]), float(p[1])))
+    return out
+
+
+def _quality(area: Area, states: list[State], mission: int, horizon: int, budgets: list[int],
+             seed: int) -> None:
+    ex = make_planner("exhaustive", horizon=horizon)
+    print(f"\nvalue / exhaustive optimum at horizon {horizon}, {mission} steps to go, "
+          f"{len(states)} states (k = 0, no previous plan)")
+    ratios: dict[int, list[float]] = {b: [] for b in budgets}
+    t_ex: list[float] = []
+    for i, s in enumerate(states):
+        obj = CoverageObjective(area)
+        t = time.perf_counter()
+        ref = ex.plan(s, 0, mission, obj, area, None, np.random.default_rng(0))
+        t_ex.append(time.perf_counter() - t)
+        row = [f"state {i}: opt {ref.chosen_value:8.2f} (B {ref.lawnmower_value:7.2f}, "
+               f"{ref.iterations} paths, {t_ex[-1]:5.1f} s)"]
+        for b in budgets:
+            pl = make_planner("mcts-tr", horizon=horizon)
+            res = pl.plan(s, 0, mission, obj, area, None, np.random.default_rng(seed + i),
+                          Budget(iterations=b))
+            ratios[b].append(res.chosen_value / ref.chosen_value if ref.chosen_value else 1.0)
+            row.append(f"{b}:{ratios[b][-1]:.3f}")
+        print("  " + "  ".join(row))
+    for b in budgets:
+        r = ratios[b]
+        print(f"  mcts-tr {b:5d} iterations: mean {statistics.mean(r):.3f}  min {min(r):.3f}")
+
+
+def _epochs(area: Area, start: State, mission: int, horizon: int, iterations: int,
+            seed: int, name: str) -> None:
+    obj = CoverageObjective(area)
+    pl = make_planner(name, horizon=horizon)
+    prev = None
+    s = start
+    times: list[float] = []
+    its = 0
+    held = True
+    realized = 0.0
+    bound0 = None
+    for k in range(mission):
+        t = time.perf_counter()
+        res = pl.plan(s, k, mission, obj, area, prev, np.random.default_rng([seed, k]),
+                      Budget(iterations=iterations))
+        times.append(time.perf_counter() - t)
+        its += res.iterations
+        if bound0 is None:
+            bound0 = res.lawnmower_value
+        held &= res.chosen_value >= res.lawnmower_value and (
+            res.remainder_value is None or res.chosen_value >= res.remainder_value)
+        nxt = res.path[0]
+        realized += obj.path_value(np.array([nxt.point]))
+        obj.visit(np.array([nxt.point]))
+        prev, s = res, nxt
+    tt = sorted(times)
+    print(f"  {name:9s} {mission} epochs, budget {iterations}: epoch median {1e3 * tt[len(tt) // 2]:7.1f}"
+          f" ms, p95 {1e3 * tt[int(0.95 * (len(tt) - 1))]:7.1f} ms, max {1e3 * tt[-1]:7.1f} ms; "
+          f"{its / sum(times):7.0f} it/s; realized {realized:7.2f} vs B_l(s_0) {bound0:7.2f}; "
+          f"hypotheses held: {held}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer states and epochs")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    area = Area(BENCH_POLYGON)
+    rng = np.random.default_rng(args.seed)
+    start = State(math.radians(90.0), 60.0, 40.0)
+    print(f"area: {area!r}; stand-in objective: CoverageObjective (10 m cells, R = 25 m)")
+
+    mission = 40 if args.quick else 100
+    print(f"\nreceding-horizon run from {tuple(round(x, 2) for x in start)}, horizon 5, "
+          f"default budget (300 iterations)")
+    for name in ("mcts-tr", "mcts", "lawnmower"):
+        _epochs(area, start, mission if name != "lawnmower" else mission, 5, 300, args.seed,
+                name)
+
+    # a single epoch at several budgets: wall time and iterations/s
+    print("\nsingle epoch at k = 0, 100 steps to go, horizon 5")
+    obj = CoverageObjective(area)
+    for b in (100, 300, 1000, 3000):
+        pl = make_planner("mcts-tr")
+        t = time.perf_counter()
+        res = pl.plan(start, 0, 100, obj, area, None, np.random.default_rng(0),
+                      Budget(iterations=b))
+        dt = time.perf_counter() - t
+        print(f"  budget {b:5d}: {dt * 1e3:8.1f} ms, {res.iterations / dt:6.0f} it/s, "
+              f"V {res.chosen_value:.2f}, B {res.lawnmower_value:.2f}")
+
+    n_states = 3 if args.quick else 6
+    states = random_states(area, n_states, rng, margin=20.0)
+    _quality(area, states, 30 if args.quick else 40, 5, [100, 300, 1000, 3000], args.seed)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,338 @@
+"""The zenoh side every service shares: flags, session config, and the service runtime.
+
+The runtime follows the MOOS split of mail from work: zenoh callbacks only enqueue
+(key, payload) or the query object into one inbox; a single loop thread owns the node and its
+core, dispatches the inbox, runs the node's periodic `tick`, publishes the heartbeat, and
+stops cleanly (exit 0) on SIGTERM/SIGINT. Callback errors are counted; past a threshold the
+service exits non-zero so a supervisor restarts it instead of leaving it deaf.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+import zenoh
+
+from common import config as mission_config
+from proto import keys
+from proto.messages import Heartbeat
+from proto.schema import Message, ProtoError
+
+log = logging.getLogger("isobath")
+M = TypeVar("M", bound=Message)
+
+HEARTBEAT_PERIOD_S = 0.5
+MAX_CALLBACK_ERRORS = 100
+INBOX_SIZE = 200_000
+
+
+def add_common_args(p: argparse.ArgumentParser, *, config_required: bool = True) -> None:
+    """The one flag set every isobath process shares (zenoh's examples' set, plus the
+    mission file). Environment defaults (ISOBATH_*) serve docker compose."""
+    env = os.environ.get
+    g = p.add_argument_group("mission and zenoh")
+    g.add_argument("--config", default=env("ISOBATH_CONFIG"), required=config_required
+                   and not env("ISOBATH_CONFIG"), help="mission file (TOML, DESIGN §3.5)")
+    g.add_argument("--mode", choices=("peer", "client", "router"),
+                   default=env("ISOBATH_MODE", "peer"), help="zenoh mode (default peer)")
+    g.add_argument("--connect", action="append", default=None,
+                   help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; "
+                        "env ISOBATH_CONNECT, comma-separated)")
+    g.add_argument("--listen", action="append", default=None,
+                   help="zenoh endpoint to listen on (repeatable; env ISOBATH_LISTEN)")
+    g.add_argument("--zenoh-config", default=env("ISOBATH_ZENOH_CONFIG"),
+                   help="a zenoh JSON5 config file applied first (e.g. ACL, TLS)")
+    g.add_argument("--multicast-scouting", action="store_true",
+                   default=env("ISOBATH_MULTICAST_SCOUTING") == "1",
+                   help="enable zenoh multicast scouting (off by default)")
+    g.add_argument("--log-level", default=env("ISOBATH_LOG_LEVEL", "INFO"))
+
+
+def _endpoints(vals: list[str] | None, env_name: str) -> list[str]:
+    if vals:
+        return [e for v in vals for e in v.split(",") if e]
+    ev = os.environ.get(env_name, "")
+    return [e for e in ev.split(",") if e]
+
+
+def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
+    """Build a zenoh config from the shared flags: explicit endpoints, no multicast."""
+    if getattr(args, "zenoh_config", None):
+        conf = zenoh.Config.from_file(args.zenoh_config)
+    else:
+        conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(args.mode))
+    connect = _endpoints(args.connect, "ISOBATH_CONNECT")
+    listen = _endpoints(args.listen, "ISOBATH_LISTEN")
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    elif args.mode == "peer":
+        # a peer listens on an ephemeral loopback port so others can link to it directly
+        conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(args.multicast_scouting)))
+    # a hung process loses its liveliness token in ~2 s instead of 10 s
+    conf.insert_json5("transport/link/tx/lease", "2000")
+    return conf
+
+
+def setup_logging(name: str, level: str = "INFO") -> None:
+    logging.basicConfig(stream=sys.stderr, level=getattr(logging, str(level).upper(), 20),
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s")
+
+
+def load_mission(args: argparse.Namespace) -> dict[str, Any]:
+    try:
+        return mission_config.load(args.config)
+    except mission_config.ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+class Stop(Exception):
+    """Raised in the loop thread to stop the service."""
+
+
+class Runtime:
+    """One service's zenoh wiring and work loop. Nodes call these methods in `start`."""
+
+    def __init__(self, name: str, session: zenoh.Session, vehicle: str) -> None:
+        self.name = name
+        self.session = session
+        self.vehicle = vehicle
+        self.counters: Counter[str] = Counter()
+        self._inbox: queue.Queue[tuple[Callable[..., None], tuple[Any, ...]]] = queue.Queue(
+            INBOX_SIZE)
+        self._handles: list[Any] = []
+        self._stop = threading.Event()
+        self.loops = 0
+        self.exit_code = 0
+        self._hb_pub: Any = None
+        self._hb_last = 0.0
+
+    # -- declarations -------------------------------------------------------------------
+    def publisher(self, key: str, *, reliable: bool = True) -> zenoh.Publisher:
+        """BLOCK + express for data that must not be lost; DROP for views."""
+        if reliable:
+            pub = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        else:
+            pub = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.DROP)
+        self._handles.append(pub)
+        return pub
+
+    def subscribe(self, key: str, handler: Callable[[str, bytes], None]) -> None:
+        """`handler(key, payload)` runs later in the loop thread, in arrival order."""
+        def cb(sample: zenoh.Sample) -> None:
+            try:
+                self._enqueue(handler, (str(sample.key_expr), sample.payload.to_bytes()))
+            except Exception:  # never let an exception make the subscriber deaf silently
+                self.counters["callback_errors"] += 1
+        self._handles.append(self.session.declare_subscriber(key, cb))
+
+    def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
+        """`handler(query)` runs in the loop thread; reply with `reply()`."""
+        def cb(q: zenoh.Query) -> None:
+            try:
+                self._enqueue(handler, (q,))
+            except Exception:
+                self.counters["callback_errors"] += 1
+        self._handles.append(self.session.declare_queryable(key, cb))
+
+    def liveliness_subscribe(self, key: str, handler: Callable[[str, bool], None]) -> None:
+        def cb(sample: zenoh.Sample) -> None:
+            try:
+                alive = sample.kind == zenoh.SampleKind.PUT
+                self._enqueue(handler, (str(sample.key_expr), alive))
+            except Exception:
+                self.counters["callback_errors"] += 1
+        self._handles.append(
+            self.session.liveliness().declare_subscriber(key, cb, history=True))
+
+    def call_soon(self, fn: Callable[..., None], *args: Any) -> None:
+        """Run `fn(*args)` in the loop thread (thread-safe; for I/O threads)."""
+        self._enqueue(fn, args)
+
+    def _enqueue(self, fn: Callable[..., None], args: tuple[Any, ...]) -> None:
+        try:
+            self._inbox.put_nowait((fn, args))
+        except queue.Full:
+            self.counters["inbox_full_waits"] += 1
+            self._inbox.put((fn, args), timeout=5.0)
+
+    def decode(self, cls: type[M], payload: bytes, key: str = "") -> M | None:
+        """Decode a payload; on failure count `rejected.<message>` and log, return None."""
+        try:
+            return cls.decode(payload)
+        except ProtoError as e:
+            self.counters[f"rejected.{cls.NAME}"] += 1
+            n = self.counters[f"rejected.{cls.NAME}"]
+            if n <= 20 or n % 1000 == 0:
+                log.warning("rejected %s on %s (#%d): %s", cls.NAME, key, n, e)
+            return None
+
+    def stop(self, code: int = 0) -> None:
+        self.exit_code = code
+        self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    # -- loop ---------------------------------------------------------------------------
+    def run(self, node: Any, *, tick_period: float = 0.05) -> int:
+        """Run until stopped. Returns the exit code."""
+        token = self.session.liveliness().declare_token(keys.health(self.name, self.vehicle))
+        self._hb_pub = self.publisher(keys.heartbeat(self.name, self.vehicle), reliable=False)
+        node.start(self)
+        next_tick = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                timeout = max(0.0, next_tick - time.monotonic())
+                try:
+                    fn, args = self._inbox.get(timeout=timeout)
+                    self._dispatch(fn, args)
+                    # drain what is queued without sleeping, but keep ticking
+                    while time.monotonic() < next_tick and not self._stop.is_set():
+                        try:
+                            fn, args = self._inbox.get_nowait()
+                        except queue.Empty:
+                            break
+                        self._dispatch(fn, args)
+                except queue.Empty:
+                    pass
+                now = time.monotonic()
+                if now >= next_tick:
+                    next_tick = now + tick_period
+                    self.loops += 1
+                    self._guard(node.tick)
+                    self._heartbeat(node)
+                if self.counters["callback_errors"] > MAX_CALLBACK_ERRORS:
+                    log.error("too many callback errors (%d); exiting for a restart",
+                              self.counters["callback_errors"])
+                    self.exit_code = 3
+                    break
+        finally:
+            try:
+                self._guard(node.close)
+            finally:
+                for h in reversed(self._handles):
+                    try:
+                        h.undeclare()
+                    except Exception:
+                        pass
+                token.undeclare()
+        return self.exit_code
+
+    def _dispatch(self, fn: Callable[..., None], args: tuple[Any, ...]) -> None:
+        try:
+            fn(*args)
+        except Stop:
+            self._stop.set()
+        except Exception:
+            self.counters["handler_errors"] += 1
+            log.exception("handler %s failed", getattr(fn, "__name__", fn))
+            if self.counters["handler_errors"] > MAX_CALLBACK_ERRORS:
+                self.exit_code = 3
+                self._stop.set()
+
+    def _guard(self, fn: Callable[[], None]) -> None:
+        try:
+            fn()
+        except Stop:
+            self._stop.set()
+        except Exception:
+            self.counters["handler_errors"] += 1
+            log.exception("%s failed", getattr(fn, "__name__", fn))
+
+    def _heartbeat(self, node: Any) -> None:
+        wall = time.time()
+        if wall - self._hb_last < HEARTBEAT_PERIOD_S:
+            return
+        self._hb_last = wall
+        counters = dict(self.counters)
+        counters.update(getattr(node, "counters", {}) or {})
+        hb = Heartbeat(service=self.name, pid=os.getpid(), wall=wall, loops=self.loops,
+                       counters={k: int(v) for k, v in counters.items()},
+                       t=getattr(node, "vehicle_time", None))
+        self._hb_pub.put(hb.encode())
+
+
+def install_signal_handlers(rt_holder: list[Runtime]) -> None:
+    """SIGTERM/SIGINT stop the loop (also as PID 1 in a container)."""
+    def handler(signum: int, frame: Any) -> None:
+        if rt_holder:
+            rt_holder[0].stop(0)
+        else:
+            raise SystemExit(0)
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def serve(name: str, args: argparse.Namespace, make_node: Callable[[dict[str, Any]], Any],
+          *, tick_period: float = 0.05) -> int:
+    """The `__main__` of every service: config, session, signals, liveliness, loop."""
+    setup_logging(name, args.log_level)
+    cfg = load_mission(args) if args.config else {}
+    vehicle = cfg.get("mission", {}).get("vehicle", keys.DEFAULT_VEHICLE)
+    holder: list[Runtime] = []
+    install_signal_handlers(holder)
+    node = make_node(cfg)
+    conf = zenoh_config(args)
+    with zenoh.open(conf) as session:
+        rt = Runtime(name, session, vehicle)
+        holder.append(rt)
+        log.info("%s up (pid %d, zenoh %s)", name, os.getpid(), session.info.zid())
+        code = rt.run(node, tick_period=tick_period)
+    log.info("%s stopped (exit %d)", name, code)
+    return code
+
+
+def reply(query: zenoh.Query, msg: Message) -> None:
+    """Reply to a query on its own key expression, then finalise it."""
+    try:
+        query.reply(query.key_expr, msg.encode())
+    finally:
+        query.drop()
+
+
+def reply_error(query: zenoh.Query, text: str) -> None:
+    try:
+        query.reply_err(json.dumps({"error": text}).encode())
+    finally:
+        query.drop()
+
+
+def help_epilog(subscribes: list[str], publishes: list[str], serves: list[str],
+                config_keys: list[str]) -> str:
+    """The interface a service prints in --help (MOOS `-i`)."""
+    def block(title: str, items: list[str]) -> str:
+        return f"{title}:\n" + ("\n".join(f"  {i}" for i in items) if items else "  (none)")
+    return "\n\n".join([
+        block("subscribes", subscribes), block("publishes", publishes),
+        block("serves", serves), block("mission-file keys", config_keys),
+        "V is [mission] vehicle (default 690). Stops cleanly (exit 0) on SIGTERM/SIGINT.",
+    ])
+
+
+def parser(prog: str, description: str, epilog: str) -> argparse.ArgumentParser:
+    return argparse.ArgumentParser(prog=prog, description=description, epilog=epilog,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def repo_root() -> Path:
+    return Path(__file__).resolve().parent.parent

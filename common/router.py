@@ -1,0 +1,45 @@
+"""The embedded zenoh router: a Python process in router mode (no zenohd binary needed).
+
+It gives discovery (gossip) and the shore link; services talk peer to peer, so losing the
+router does not lose data between services already linked. Run:
+`python -m common.router --listen tcp/127.0.0.1:7447 [--config mission.toml]`.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+from common import bus
+
+
+class RouterNode:
+    counters: dict[str, int] = {}
+
+    def start(self, rt: bus.Runtime) -> None:
+        pass
+
+    def tick(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = bus.parser("python -m common.router", __doc__.splitlines()[0], bus.help_epilog(
+        [], ["auv/V/health/router (liveliness), auv/V/health/router/heartbeat"], [
+            "routing and liveliness for every peer and client that connects"], []))
+    bus.add_common_args(p, config_required=False)
+    args = p.parse_args(argv)
+    args.mode = "router"
+    if not (args.listen or bus._endpoints(None, "ISOBATH_LISTEN")):
+        args.listen = ["tcp/127.0.0.1:7447"]
+
+    def make(cfg: dict[str, Any]) -> RouterNode:
+        return RouterNode()
+    return bus.serve("router", args, make)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

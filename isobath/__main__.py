@@ -1,0 +1,5 @@
+import sys
+
+from isobath.cli import main
+
+sys.exit(main())

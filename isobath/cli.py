@@ -1,0 +1,42 @@
+"""The `isobath` command."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from common.config import PLANNER_KINDS
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="isobath", description="Find an isobath with an AUV: GP map, level-set reward, "
+        "receding-horizon MCTS with a certified lower bound.")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    m = sub.add_parser("mission", help="run a whole simulated mission, every service its own "
+                       "process; writes log.mcap, summary.json, report.md and figures",
+                       description="Run a simulated mission end to end (DESIGN §3.5).")
+    m.add_argument("--config", help="mission file (default configs/claytor.toml)")
+    m.add_argument("--terrain", help="terrain .npz (depth, north, east) to simulate")
+    m.add_argument("--planner", choices=PLANNER_KINDS, help="override [planner] kind")
+    m.add_argument("--steps", type=int, help="override [mission] steps")
+    m.add_argument("--seed", type=int, help="override the planner and sim seeds")
+    m.add_argument("--clock", help="lockstep (default), realtime or xFACTOR, e.g. x10")
+    m.add_argument("--out", help="mission folder (default runs/<time>-<planner>)")
+    m.add_argument("--timeout", type=float, help="give up after this many wall seconds")
+    t = sub.add_parser("terrain", help="write the default lake terrain (.npz) from a seed")
+    t.add_argument("--out", default="configs/claytor_terrain.npz")
+    t.add_argument("--seed", type=int, default=None)
+    args = p.parse_args(argv)
+    if args.cmd == "mission":
+        from isobath.mission import run
+        return run(args)
+    if args.cmd == "terrain":
+        from sim import claytor
+        return claytor.main(["--out", args.out] + ([] if args.seed is None
+                                                   else ["--seed", str(args.seed)]))
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

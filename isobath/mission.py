@@ -1,0 +1,218 @@
+"""`isobath mission`: a whole simulated mission with every service as its own process.
+
+Starts the router, logger, mapping, navigation, the simulated vehicle, the gateway and the
+planner; follows the mission on the bus (a progress line); when the last step's bound is
+published, snapshots the map, stops everything with SIGTERM (checking exit codes), and
+writes `summary.json`, `report.md`, the figures and `log.mcap` into the mission folder.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common import config as mcfg
+from isobath import procs
+from isobath.summary import build_summary, write_outputs
+from proto import keys
+from proto import messages as msg
+
+REPO = procs.REPO
+DEFAULT_CONFIG = REPO / "configs" / "claytor.toml"
+
+
+def resolve_config(args: Any) -> dict[str, Any]:
+    over: dict[str, dict[str, Any]] = {}
+    if args.planner:
+        over.setdefault("planner", {})["kind"] = args.planner
+    if args.steps is not None:
+        over.setdefault("mission", {})["steps"] = args.steps
+    if args.seed is not None:
+        over.setdefault("planner", {})["seed"] = args.seed
+        over.setdefault("sim", {})["seed"] = args.seed
+    if args.clock:
+        over.setdefault("sim", {})["clock"] = args.clock
+    if args.terrain:
+        over.setdefault("sim", {})["terrain"] = str(Path(args.terrain).resolve())
+    return mcfg.load(args.config or DEFAULT_CONFIG, over)
+
+
+def ensure_terrain(cfg: dict[str, Any]) -> Path:
+    """The mission's terrain file; the default lake is generated from its seed if absent."""
+    path = Path(cfg["sim"]["terrain"]) if cfg["sim"]["terrain"] else \
+        REPO / "configs" / "claytor_terrain.npz"
+    if not path.exists():
+        if path.name != "claytor_terrain.npz":
+            raise SystemExit(f"error: terrain file {path} does not exist")
+        from sim import claytor
+        print(f"generating the default lake terrain into {path}", file=sys.stderr)
+        claytor.generate_claytor().save(path)
+    cfg["sim"]["terrain"] = str(path)
+    return path
+
+
+class Follower:
+    """Collects what the summary needs from the bus."""
+
+    def __init__(self, session: zenoh.Session, vehicle: str) -> None:
+        self.q: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self.epochs: dict[int, msg.Epoch] = {}
+        self.bounds: dict[int, msg.Bound] = {}
+        self.events: list[msg.VehicleEvent] = []
+        self.track: list[tuple[float, float, float]] = []
+        self.soundings_published = 0
+        self.watermark: msg.Watermark | None = None
+        self.segments: list[msg.Segment] = []
+        self.rejected = 0
+        self.subs = [session.declare_subscriber(k, self._cb) for k in (
+            keys.plan_epoch(vehicle), keys.plan_bound(vehicle), keys.vehicle_event(vehicle),
+            keys.nav(vehicle), keys.soundings(vehicle), keys.map_watermark(vehicle),
+            keys.plan_segment(vehicle))]
+        self.vehicle = vehicle
+
+    def _cb(self, s: zenoh.Sample) -> None:
+        self.q.put((str(s.key_expr), s.payload.to_bytes()))
+
+    def drain(self, timeout: float) -> None:
+        v = self.vehicle
+        try:
+            key, payload = self.q.get(timeout=timeout)
+        except queue.Empty:
+            return
+        while True:
+            try:
+                if key == keys.plan_epoch(v):
+                    e = msg.Epoch.decode(payload)
+                    self.epochs[e.step] = e
+                elif key == keys.plan_bound(v):
+                    b = msg.Bound.decode(payload)
+                    self.bounds[b.step] = b
+                elif key == keys.vehicle_event(v):
+                    self.events.append(msg.VehicleEvent.decode(payload))
+                elif key == keys.nav(v):
+                    n = msg.Nav.decode(payload)
+                    self.track.append((n.t, n.north, n.east))
+                elif key == keys.soundings(v):
+                    self.soundings_published += len(msg.Soundings.decode(payload).depths)
+                elif key == keys.map_watermark(v):
+                    self.watermark = msg.Watermark.decode(payload)
+                elif key == keys.plan_segment(v):
+                    self.segments.append(msg.Segment.decode(payload))
+            except Exception as ex:  # a bad message must not stop the mission's bookkeeping
+                self.rejected += 1
+                print(f"\nwarning: undecodable message on {key}: {ex}", file=sys.stderr)
+            try:
+                key, payload = self.q.get_nowait()
+            except queue.Empty:
+                return
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+
+
+def snapshot(session: zenoh.Session, vehicle: str) -> msg.Snapshot:
+    for r in session.get(keys.map_snapshot(vehicle), timeout=10.0):
+        if r.ok is not None:
+            return msg.Snapshot.decode(r.ok.payload.to_bytes())
+    raise RuntimeError("the mapping service did not answer the snapshot query")
+
+
+def progress(f: Follower, steps: int, t0: float) -> str:
+    k = len(f.bounds)
+    e = max(f.epochs) + 1 if f.epochs else 0
+    cum = f.bounds[max(f.bounds)].cumulative_reward if f.bounds else 0.0
+    cert = f.bounds[max(f.bounds)].certified_bound if f.bounds else float("nan")
+    samples = f.watermark.seq if f.watermark else 0
+    vt = f.watermark.t if f.watermark else 0.0
+    bar_w = 24
+    done = int(bar_w * k / steps)
+    return (f"\r[{'#' * done}{'.' * (bar_w - done)}] step {k:3d}/{steps} planned {e:3d} "
+            f"reward {cum:8.2f} bound {cert:8.2f} samples {samples:5d} "
+            f"vehicle t {vt:7.1f} s wall {time.monotonic() - t0:6.1f} s")
+
+
+def run(args: Any) -> int:
+    cfg = resolve_config(args)
+    terrain_path = ensure_terrain(cfg)
+    steps = cfg["mission"]["steps"]
+    vehicle = cfg["mission"]["vehicle"]
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out) if args.out else REPO / "runs" / f"{stamp}-{cfg['planner']['kind']}"
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "mission.toml"
+    cfg_path.write_text(mcfg.dumps(cfg))
+    router_port, sim_port = procs.free_port(), procs.free_port()
+    router = f"tcp/127.0.0.1:{router_port}"
+    ps = procs.ProcessSet(out / "logs")
+    wall0 = time.monotonic()
+    print(f"isobath mission: {steps} steps, planner {cfg['planner']['kind']}, clock "
+          f"{cfg['sim']['clock']}, seed {cfg['planner']['seed']} → {out}", file=sys.stderr)
+    ok = False
+    exit_codes: dict[str, Any] = {}
+    timeout = float(args.timeout) if args.timeout else max(600.0, 20.0 * steps)
+    with zenoh.open(procs.client_config(router)) as session:
+        live = procs.Liveliness(session, vehicle)
+        follower = Follower(session, vehicle)
+        try:
+            procs.start_stack(ps, cfg_path, router_port=router_port, sim_port=sim_port,
+                              out_dir=out, live=live)
+            print(f"all services up in {time.monotonic() - wall0:.1f} s", file=sys.stderr)
+            last_line = 0.0
+            while len(follower.bounds) < steps:
+                follower.drain(0.2)
+                if time.monotonic() - last_line > 0.5:
+                    sys.stderr.write(progress(follower, steps, wall0))
+                    sys.stderr.flush()
+                    last_line = time.monotonic()
+                dead = ps.dead()
+                if dead:
+                    raise RuntimeError(f"{dead[0].name} died (exit {dead[0].popen.returncode}):"
+                                       f"\n{dead[0].tail()}")
+                if time.monotonic() - wall0 > timeout:
+                    raise TimeoutError(f"mission not complete after {timeout:.0f} s")
+            sys.stderr.write(progress(follower, steps, wall0) + "\n")
+            snap = snapshot(session, vehicle)
+            follower.drain(0.5)
+            ok = True
+        except (RuntimeError, TimeoutError) as e:
+            print(f"\nerror: {e}", file=sys.stderr)
+            snap = None
+        finally:
+            exit_codes = {n: {"exit": c, "stop_s": round(dt, 3)}
+                          for n, (c, dt) in ps.stop_all(procs.stop_order()).items()}
+            follower.drain(0.1)
+            follower.close()
+            live.undeclare()
+    mission_wall = time.monotonic() - wall0
+    if not ok or snap is None:
+        print(f"mission failed; service logs are in {out / 'logs'}", file=sys.stderr)
+        return 1
+    bad = {n: c for n, c in exit_codes.items() if c["exit"] != 0}
+    summary = build_summary(cfg, follower, snap, terrain_path, mission_wall, exit_codes)
+    write_outputs(out, cfg, summary, follower, snap, terrain_path)
+    print(f"done in {mission_wall:.1f} s: final reward {summary['final_reward']:.3f}, "
+          f"initial bound {summary['initial_bound']:.3f}, certified bound "
+          f"{summary['certified_bound']:.3f}, within_10m {summary['isobath']['within_10m']}"
+          f"\n  {out / 'summary.json'}\n  {out / 'report.md'}\n  {out / 'log.mcap'}",
+          file=sys.stderr)
+    if bad:
+        print(f"warning: services that did not stop cleanly: {json.dumps(bad)}",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def finite_or_none(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+__all__ = ["run", "np"]

@@ -1,0 +1,207 @@
+"""Starting and stopping isobath's processes (used by `isobath mission` and the tests).
+
+Each service is its own OS process (`python -m services.<name>`), in its own session so a
+signal reaches only it; readiness is its liveliness token, never a sleep.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import zenoh
+
+from proto import keys
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def client_config(router: str) -> zenoh.Config:
+    """A peer session linked to the router, multicast scouting off."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("connect/endpoints", f'["{router}"]')
+    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen[bytes]
+    log_path: Path
+    log_file: IO[bytes] | None = None
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def tail(self, n: int = 40) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+
+@dataclass
+class ProcessSet:
+    """A set of started processes with their logs in `log_dir`."""
+
+    log_dir: Path
+    procs: dict[str, Proc] = field(default_factory=dict)
+    env: dict[str, str] = field(default_factory=dict)
+
+    def start(self, name: str, module: str, args: list[str]) -> Proc:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        path = self.log_dir / f"{name}.log"
+        f = open(path, "ab")
+        env = dict(os.environ)
+        env["PYTHONUNBUFFERED"] = "1"
+        env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+        env.update(self.env)
+        p = subprocess.Popen([sys.executable, "-m", module, *args], stdout=f,
+                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                             start_new_session=True, env=env, cwd=str(REPO))
+        proc = Proc(name, p, path, f)
+        self.procs[name] = proc
+        return proc
+
+    def dead(self) -> list[Proc]:
+        return [p for p in self.procs.values() if not p.alive()]
+
+    def stop(self, name: str, timeout: float = 5.0) -> tuple[int | None, float]:
+        """SIGTERM one process; returns (exit code, seconds it took). SIGKILL on timeout."""
+        proc = self.procs[name]
+        t0 = time.monotonic()
+        if proc.alive():
+            try:
+                proc.popen.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        try:
+            code: int | None = proc.popen.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.popen.kill()
+            proc.popen.wait()
+            code = None
+        if proc.log_file:
+            proc.log_file.close()
+        return code, time.monotonic() - t0
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        self.procs[name].popen.send_signal(sig)
+
+    def stop_all(self, order: list[str] | None = None, timeout: float = 5.0
+                 ) -> dict[str, tuple[int | None, float]]:
+        names = order or list(reversed(self.procs))
+        out = {}
+        for n in names:
+            if n in self.procs:
+                out[n] = self.stop(n, timeout)
+        return out
+
+
+class Liveliness:
+    """Tracks `auv/V/health/*` tokens through a session."""
+
+    def __init__(self, session: zenoh.Session, vehicle: str) -> None:
+        self._alive: set[str] = set()
+        self._cv = threading.Condition()
+        self._sub = session.liveliness().declare_subscriber(
+            keys.health_all(vehicle), self._cb, history=True)
+
+    def _cb(self, sample: zenoh.Sample) -> None:
+        name = keys.service_of_health_key(str(sample.key_expr))
+        with self._cv:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(name)
+            else:
+                self._alive.discard(name)
+            self._cv.notify_all()
+
+    def alive(self, name: str) -> bool:
+        with self._cv:
+            return name in self._alive
+
+    def wait(self, names: list[str] | str, timeout: float = 30.0,
+             procs: ProcessSet | None = None, gone: bool = False) -> None:
+        """Wait until every name's token is up (or, with gone=True, down)."""
+        want = [names] if isinstance(names, str) else list(names)
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while True:
+                pending = [n for n in want if (n in self._alive) == gone]
+                if not pending:
+                    return
+                if procs is not None:
+                    dead = [p for p in procs.dead() if p.name in pending]
+                    if dead:
+                        raise RuntimeError(f"{dead[0].name} exited with code "
+                                           f"{dead[0].popen.returncode} before it was ready:\n"
+                                           f"{dead[0].tail()}")
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"liveliness of {pending} not "
+                                       f"{'gone' if gone else 'up'} after {timeout:.0f} s")
+                self._cv.wait(min(left, 0.2))
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+
+
+def service_args(config: Path, router: str, extra: list[str] | None = None) -> list[str]:
+    return ["--config", str(config), "--connect", router, *(extra or [])]
+
+
+def start_stack(ps: ProcessSet, config: Path, *, router_port: int, sim_port: int,
+                out_dir: Path, live: Liveliness, planner: str | None = None,
+                with_sim: bool = True, with_logger: bool = True,
+                services: tuple[str, ...] = ("mapping", "navigation", "gateway", "planner"),
+                timeout: float = 60.0) -> None:
+    """Start router, logger, sim and the services in dependency order, each waited for."""
+    router = f"tcp/127.0.0.1:{router_port}"
+    ps.start("router", "common.router", ["--config", str(config), "--listen", router])
+    live.wait("router", timeout, ps)
+    if with_logger:
+        ps.start("logger", "services.logger", service_args(config, router,
+                                                           ["--out", str(out_dir)]))
+        live.wait("logger", timeout, ps)
+    order: list[tuple[str, str, list[str]]] = []
+    for s in services:
+        if s == "gateway":
+            if with_sim:
+                order.append(("sim", "sim", ["--listen-tcp", f"127.0.0.1:{sim_port}"]))
+            order.append(("gateway", "services.gateway", ["--vehicle",
+                                                           f"127.0.0.1:{sim_port}"]))
+        elif s == "planner":
+            order.append(("planner", "services.planner",
+                          ["--planner", planner] if planner else []))
+        else:
+            order.append((s, f"services.{s}", []))
+    for name, module, extra in order:
+        ps.start(name, module, service_args(config, router, extra))
+        live.wait(name, timeout, ps)
+
+
+def stop_order() -> list[str]:
+    """Producers first, the logger and the router last (so everything is recorded)."""
+    return ["planner", "gateway", "sim", "navigation", "mapping", "logger", "router"]
+
+
+def as_dict(x: Any) -> Any:
+    return x

@@ -1,0 +1,98 @@
+"""Every key expression of DESIGN §3.2, built in one place. Nothing else writes a key."""
+
+from __future__ import annotations
+
+DEFAULT_VEHICLE = "690"
+SERVICES = ("gateway", "navigation", "mapping", "planner", "logger", "sim", "router", "mission")
+
+
+def _check(vehicle: str) -> str:
+    v = str(vehicle)
+    if not v or any(c in v for c in "/*$?#"):
+        raise ValueError(f"vehicle id {v!r} is not a valid key chunk")
+    return v
+
+
+def root(vehicle: str = DEFAULT_VEHICLE) -> str:
+    return f"auv/{_check(vehicle)}"
+
+
+def all_keys(vehicle: str | None = None) -> str:
+    """`auv/**` (every vehicle) or `auv/V/**`."""
+    return "auv/**" if vehicle is None else f"{root(vehicle)}/**"
+
+
+def nav(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/nav"
+
+
+def dvl(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/dvl"
+
+
+def soundings(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/soundings"
+
+
+def map_samples(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/map/samples"
+
+
+def map_watermark(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/map/watermark"
+
+
+def map_predict(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/map/predict"
+
+
+def map_snapshot(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/map/snapshot"
+
+
+def map_grid(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/map/grid"
+
+
+def map_isobath(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/map/isobath"
+
+
+def plan_segment(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/plan/segment"
+
+
+def plan_epoch(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/plan/epoch"
+
+
+def plan_bound(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/plan/bound"
+
+
+def vehicle_event(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/vehicle/event"
+
+
+def health(service: str, v: str = DEFAULT_VEHICLE) -> str:
+    """Liveliness token key of a service."""
+    return f"{root(v)}/health/{service}"
+
+
+def heartbeat(service: str, v: str = DEFAULT_VEHICLE) -> str:
+    """Heartbeat publication key of a service (under its health key)."""
+    return f"{health(service, v)}/heartbeat"
+
+
+def health_all(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/health/*"
+
+
+def heartbeat_all(v: str = DEFAULT_VEHICLE) -> str:
+    return f"{root(v)}/health/*/heartbeat"
+
+
+def service_of_health_key(key: str) -> str:
+    """`auv/V/health/<service>[/heartbeat]` → `<service>`."""
+    parts = str(key).split("/")
+    return parts[3] if len(parts) >= 4 and parts[2] == "health" else ""

@@ -1,0 +1,268 @@
+"""Every bus message of DESIGN §3.2, defined once.
+
+Units: metres, seconds (vehicle time `t`), radians for headings and attitude, m/s for speed.
+Positions are (north, east) in the mission's NED frame; depth is positive down.
+Arrays travel as DESIGN §3.1 array maps (see `proto.arrays`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from proto.schema import Field, Message, ProtoError, message
+
+_f = Field
+
+
+@message
+class Nav(Message):
+    """auv/V/nav — the vehicle's navigation solution (from the gateway)."""
+
+    NAME = "nav"
+    FIELDS = (
+        _f("t", "float"), _f("north", "float"), _f("east", "float"),
+        _f("depth", "float", lo=-10.0, hi=11000.0), _f("heading", "float"),
+        _f("pitch", "float", lo=-np.pi, hi=np.pi), _f("roll", "float", lo=-np.pi, hi=np.pi),
+        _f("speed", "float", lo=-20.0, hi=20.0),
+    )
+
+
+@message
+class Dvl(Message):
+    """auv/V/dvl — one DVL ping: 4 slant ranges (m), valid flags and the beam geometry.
+
+    `ranges` is a (4,) <f8 array (NaN allowed where a beam is invalid), `valid` a (4,) |u1
+    array of 0/1, `azimuths_deg` the beam azimuths from the bow (clockwise), `janus_deg` the
+    beam tilt from the vehicle's vertical axis. `ping` is the vehicle's ping counter.
+    """
+
+    NAME = "dvl"
+    FIELDS = (
+        _f("t", "float"), _f("ping", "int", lo=0),
+        _f("ranges", "array", ndim=1, length=4, dtype="<f8", allow_nan=True),
+        _f("valid", "array", ndim=1, length=4, dtype="|u1"),
+        _f("janus_deg", "float", lo=0.0, hi=89.0),
+        _f("azimuths_deg", "floats", length=4),
+    )
+
+
+@message
+class Soundings(Message):
+    """auv/V/soundings — a batch of lake-bed points from one DVL ping (may be empty).
+
+    points (n, 2) <f8 north/east, depths (n,) <f8, beams (n,) |u1 beam index 0..3.
+    `ping` is the ping the batch came from (-1 for a time-only batch that carries no
+    points and only advances the pipeline's clock).
+    """
+
+    NAME = "soundings"
+    FIELDS = (
+        _f("t", "float"), _f("ping", "int", lo=-1),
+        _f("points", "array", ndim=2, cols=2, dtype="<f8"),
+        _f("depths", "array", ndim=1, dtype="<f8"),
+        _f("beams", "array", ndim=1, dtype="|u1"),
+    )
+
+    def validate(self) -> None:
+        n = self.points.shape[0]
+        if self.depths.shape[0] != n or self.beams.shape[0] != n:
+            raise ProtoError(f"soundings: points, depths and beams lengths differ "
+                             f"({n}, {self.depths.shape[0]}, {self.beams.shape[0]})")
+
+
+@message
+class Sample(Message):
+    """auv/V/map/samples — one retained sample, in order, gap-free `seq` from 1."""
+
+    NAME = "sample"
+    FIELDS = (
+        _f("seq", "int", lo=1), _f("t", "float"), _f("north", "float"), _f("east", "float"),
+        _f("depth", "float"),
+    )
+
+
+@message
+class Watermark(Message):
+    """auv/V/map/watermark — latest vehicle time fully ingested, the last seq, and the
+    number of soundings ingested so far."""
+
+    NAME = "watermark"
+    FIELDS = (_f("t", "float"), _f("seq", "int", lo=0),
+              _f("soundings", "int", required=False, default=0))
+
+
+@message
+class PredictRequest(Message):
+    """Query payload of auv/V/map/predict: points (n, 2) north/east."""
+
+    NAME = "predict_request"
+    FIELDS = (_f("points", "array", ndim=2, cols=2, dtype="<f8"),)
+
+
+@message
+class PredictReply(Message):
+    """Reply of auv/V/map/predict: mean and std (n,) of the lake-bed depth; `seq` is the last
+    retained sample the answer is based on."""
+
+    NAME = "predict_reply"
+    FIELDS = (_f("mean", "array", ndim=1, dtype="<f8"), _f("std", "array", ndim=1, dtype="<f8"),
+              _f("seq", "int", lo=0))
+
+
+@message
+class SnapshotRequest(Message):
+    """Query payload of auv/V/map/snapshot (optional): samples with seq > `after` only."""
+
+    NAME = "snapshot_request"
+    FIELDS = (_f("after", "int", required=False, default=0, lo=0),)
+
+
+@message
+class Snapshot(Message):
+    """Reply of auv/V/map/snapshot: the retained samples (optionally those after a seq).
+
+    points (k, 2), depths (k,), times (k,) vehicle time of each sample, seqs (k,) <i8;
+    `seq` is the last seq held."""
+
+    NAME = "snapshot"
+    FIELDS = (
+        _f("points", "array", ndim=2, cols=2, dtype="<f8"),
+        _f("depths", "array", ndim=1, dtype="<f8"),
+        _f("seq", "int", lo=0),
+        _f("times", "array", ndim=1, dtype="<f8", required=False),
+        _f("seqs", "array", ndim=1, dtype="<i8", required=False),
+    )
+
+
+@message
+class Grid(Message):
+    """auv/V/map/grid — posterior mean/std on the area grid (low rate). mean/std are
+    (len(north), len(east)); NaN outside the area."""
+
+    NAME = "grid"
+    FIELDS = (
+        _f("t", "float"), _f("seq", "int", lo=0),
+        _f("north", "array", ndim=1, dtype="<f8"), _f("east", "array", ndim=1, dtype="<f8"),
+        _f("mean", "array", ndim=2, dtype="<f8", allow_nan=True),
+        _f("std", "array", ndim=2, dtype="<f8", allow_nan=True),
+    )
+
+
+@message
+class Isobath(Message):
+    """auv/V/map/isobath — the estimated isobath as polylines (a list of (m, 2) arrays)."""
+
+    NAME = "isobath"
+    FIELDS = (_f("t", "float"), _f("seq", "int", lo=0), _f("level", "float"),
+              _f("lines", "any"))
+
+    def validate(self) -> None:
+        from proto.arrays import ArrayError, decode_array
+        if not isinstance(self.lines, list):
+            raise ProtoError("isobath.lines: expected a list of arrays")
+        try:
+            self.lines = [
+                line if isinstance(line, np.ndarray) else decode_array(line, name="line", ndim=2)
+                for line in self.lines
+            ]
+        except ArrayError as e:
+            raise ProtoError(str(e)) from None
+
+    def to_map(self) -> dict[str, Any]:
+        from proto.arrays import encode_array
+        m = Message.to_map(self)
+        m["lines"] = [encode_array(line, "<f8") for line in self.lines]
+        return m
+
+
+@message
+class Segment(Message):
+    """auv/V/plan/segment and the TCP `segment` frame: the next line to drive.
+
+    seq: strictly increasing from 1; step: the mission step k this segment executes (s_k to
+    s_k+1); start/end [north, east] (m); heading (rad) of the line; speed (m/s); depth (m);
+    valid_until: vehicle time after which the segment is stale and must not be sent or
+    started; final: the last segment of the mission.
+    """
+
+    NAME = "segment"
+    FRAME_TYPE = None
+    FIELDS = (
+        _f("seq", "int", lo=1), _f("step", "int", lo=0), _f("t", "float"),
+        _f("start", "floats", length=2), _f("end", "floats", length=2),
+        _f("heading", "float"), _f("speed", "float", lo=0.05, hi=10.0),
+        _f("depth", "float", lo=0.0, hi=500.0), _f("valid_until", "float"),
+        _f("final", "bool", required=False, default=False),
+        _f("contingency", "bool", required=False, default=False),
+    )
+
+
+@message
+class Epoch(Message):
+    """auv/V/plan/epoch — one record per planning step (DESIGN §3.3).
+
+    root [heading_rad, north, east]; path (n, 3) states of the chosen short path after the
+    root; terminal (m, 3) the terminal lawnmower after the path (the gateway's contingency).
+    """
+
+    NAME = "epoch"
+    FIELDS = (
+        _f("step", "int", lo=0), _f("t", "float"), _f("root", "floats", length=3),
+        _f("planner", "str"), _f("horizon", "int", lo=0), _f("chosen_value", "float"),
+        _f("remainder_value", "float", required=False),
+        _f("lawnmower_value", "float"), _f("iterations", "int", lo=0),
+        _f("plan_time_s", "float", lo=0.0),
+        _f("path", "array", ndim=2, cols=3, dtype="<f8"),
+        _f("segment", "int", lo=1),
+        _f("terminal", "array", ndim=2, cols=3, dtype="<f8", required=False),
+        _f("mission_steps", "int", required=False, default=0, lo=0),
+    )
+
+
+@message
+class Bound(Message):
+    """auv/V/plan/bound — per executed step k: the realized reward, cumulative reward, the
+    bound to go B_l(s_k+1) and the certified bound max_j (J_j + B_l(s_j))."""
+
+    NAME = "bound"
+    FIELDS = (
+        _f("step", "int", lo=0), _f("t", "float"), _f("realized_reward", "float"),
+        _f("cumulative_reward", "float"), _f("bound_to_go", "float"),
+        _f("certified_bound", "float"),
+    )
+
+
+EVENT_KINDS = (
+    "link_up", "link_down", "segment_sent", "segment_accepted", "segment_reached",
+    "segment_rejected", "hold", "loiter", "contingency", "mission_complete", "error",
+)
+
+
+@message
+class VehicleEvent(Message):
+    """auv/V/vehicle/event — what the vehicle did with our segments, and link state."""
+
+    NAME = "vehicle_event"
+    FIELDS = (
+        _f("t", "float"), _f("kind", "str", choices=EVENT_KINDS),
+        _f("seq", "int", required=False, lo=0), _f("step", "int", required=False, lo=0),
+        _f("north", "float", required=False), _f("east", "float", required=False),
+        _f("detail", "str", required=False, default=""),
+    )
+
+
+@message
+class Heartbeat(Message):
+    """auv/V/health/<service>/heartbeat — published from a service's work loop.
+
+    wall: the service's wall clock (s since epoch); loops: work-loop iterations so far;
+    counters: named counters (rejections by reason, callback errors, ...)."""
+
+    NAME = "heartbeat"
+    FIELDS = (
+        _f("service", "str"), _f("pid", "int"), _f("wall", "float"), _f("loops", "int"),
+        _f("counters", "map", required=False, default=None),
+        _f("t", "float", required=False),
+    )

@@ -1,0 +1,216 @@
+"""A small typed-schema layer: one definition per message, encode and decode side by side.
+
+Every payload is one MessagePack map with string keys (DESIGN §3.1). A message class lists
+its fields once (`Field` specs); `encode()` turns an instance into bytes readable by any
+msgpack library and `decode()` validates untrusted bytes, raising `ProtoError` with a message
+that names the message type and the bad field.
+
+Unknown extra keys are ignored on decode (forward compatibility within a major version);
+a payload whose `v` is newer than ours is rejected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+import numpy as np
+
+from proto.arrays import ArrayError, decode_array, encode_array
+
+MAX_PAYLOAD = 16 * 1024 * 1024
+T = TypeVar("T", bound="Message")
+
+
+class ProtoError(ValueError):
+    """A payload failed validation. The text names the message and the field."""
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field of a message.
+
+    kind: "float" | "int" | "str" | "bool" | "array" | "floats" | "map" | "any"
+    - "float": finite unless `allow_nan`; ints are accepted and converted.
+    - "array": DESIGN §3.1 array map; `ndim`, `cols` (size of the last axis), `dtype`.
+    - "floats": a short list of floats of length `length` (e.g. a [north, east] point).
+    - "str": optionally one of `choices`.
+    """
+
+    name: str
+    kind: str
+    required: bool = True
+    default: Any = None
+    ndim: int | None = None
+    cols: int | None = None
+    dtype: str | None = None
+    length: int | None = None
+    choices: tuple[str, ...] | None = None
+    allow_nan: bool = False
+    lo: float | None = None
+    hi: float | None = None
+
+
+def _check_float(msg: str, f: Field, x: Any) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        raise ProtoError(f"{msg}.{f.name}: expected a number, got {type(x).__name__}")
+    x = float(x)
+    if not f.allow_nan and not math.isfinite(x):
+        raise ProtoError(f"{msg}.{f.name}: must be finite, got {x}")
+    if f.lo is not None and x < f.lo:
+        raise ProtoError(f"{msg}.{f.name}: {x} is below the minimum {f.lo}")
+    if f.hi is not None and x > f.hi:
+        raise ProtoError(f"{msg}.{f.name}: {x} is above the maximum {f.hi}")
+    return x
+
+
+def _decode_value(msg: str, f: Field, x: Any) -> Any:
+    k = f.kind
+    if k == "float":
+        return _check_float(msg, f, x)
+    if k == "int":
+        if isinstance(x, bool) or not isinstance(x, int):
+            raise ProtoError(f"{msg}.{f.name}: expected an integer, got {type(x).__name__}")
+        if f.lo is not None and x < f.lo:
+            raise ProtoError(f"{msg}.{f.name}: {x} is below the minimum {f.lo}")
+        return x
+    if k == "str":
+        if not isinstance(x, str):
+            raise ProtoError(f"{msg}.{f.name}: expected a string, got {type(x).__name__}")
+        if f.choices is not None and x not in f.choices:
+            raise ProtoError(f"{msg}.{f.name}: {x!r} is not one of {list(f.choices)}")
+        return x
+    if k == "bool":
+        if not isinstance(x, bool):
+            raise ProtoError(f"{msg}.{f.name}: expected a bool, got {type(x).__name__}")
+        return x
+    if k == "floats":
+        if not isinstance(x, (list, tuple)):
+            raise ProtoError(f"{msg}.{f.name}: expected a list of numbers")
+        if f.length is not None and len(x) != f.length:
+            raise ProtoError(f"{msg}.{f.name}: expected {f.length} numbers, got {len(x)}")
+        return tuple(_check_float(msg, f, v) for v in x)
+    if k == "array":
+        try:
+            a = decode_array(x, name=f"{msg}.{f.name}", ndim=f.ndim)
+        except ArrayError as e:
+            raise ProtoError(str(e)) from None
+        if f.cols is not None and (a.ndim < 2 or a.shape[-1] != f.cols):
+            raise ProtoError(f"{msg}.{f.name}: expected shape (n, {f.cols}), got {a.shape}")
+        if f.length is not None and a.shape[0] != f.length:
+            raise ProtoError(f"{msg}.{f.name}: expected {f.length} rows, got {a.shape[0]}")
+        if f.dtype is not None:
+            a = a.astype(np.dtype(f.dtype), copy=False)
+        if a.dtype.kind == "f" and not f.allow_nan and a.size and not np.isfinite(a).all():
+            raise ProtoError(f"{msg}.{f.name}: contains NaN or inf")
+        return a
+    if k == "map":
+        if not isinstance(x, dict):
+            raise ProtoError(f"{msg}.{f.name}: expected a map, got {type(x).__name__}")
+        return x
+    return x
+
+
+def _encode_value(f: Field, x: Any) -> Any:
+    if x is None:
+        return None
+    if f.kind == "array":
+        return encode_array(x, f.dtype)
+    if f.kind == "floats":
+        return [float(v) for v in x]
+    if f.kind == "float":
+        return float(x)
+    if f.kind == "int":
+        return int(x)
+    return x
+
+
+class Message:
+    """Base of every message: subclasses are dataclasses with a FIELDS tuple."""
+
+    NAME: ClassVar[str] = "message"
+    VERSION: ClassVar[int] = 1
+    FIELDS: ClassVar[tuple[Field, ...]] = ()
+    #: TCP frames carry a `type` key (DESIGN §3.4); bus messages do not need one.
+    FRAME_TYPE: ClassVar[str | None] = None
+
+    def to_map(self) -> dict[str, Any]:
+        m: dict[str, Any] = {}
+        if self.FRAME_TYPE is not None:
+            m["type"] = self.FRAME_TYPE
+        m["v"] = self.VERSION
+        for f in self.FIELDS:
+            val = getattr(self, f.name)
+            if val is None and not f.required:
+                continue
+            m[f.name] = _encode_value(f, val)
+        return m
+
+    def encode(self) -> bytes:
+        return msgpack.packb(self.to_map(), use_bin_type=True)
+
+    @classmethod
+    def from_map(cls: type[T], m: Any) -> T:
+        name = cls.NAME
+        if not isinstance(m, dict):
+            raise ProtoError(f"{name}: payload is not a map but {type(m).__name__}")
+        v = m.get("v")
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ProtoError(f"{name}: missing or non-integer schema version 'v'")
+        if v > cls.VERSION or v < 1:
+            raise ProtoError(f"{name}: schema version {v} not supported (this build reads "
+                             f"1..{cls.VERSION})")
+        kwargs: dict[str, Any] = {}
+        for f in cls.FIELDS:
+            if f.name not in m or m[f.name] is None:
+                if f.required:
+                    raise ProtoError(f"{name}: missing required field '{f.name}'")
+                kwargs[f.name] = f.default
+                continue
+            kwargs[f.name] = _decode_value(name, f, m[f.name])
+        obj = cls(**kwargs)
+        obj.validate()
+        return obj
+
+    @classmethod
+    def decode(cls: type[T], payload: bytes | bytearray | memoryview) -> T:
+        return cls.from_map(unpack(payload, cls.NAME))
+
+    def validate(self) -> None:
+        """Cross-field checks; subclasses override and raise ProtoError."""
+
+
+def unpack(payload: bytes | bytearray | memoryview, name: str = "payload") -> Any:
+    """msgpack-decode untrusted bytes with limits, raising ProtoError."""
+    b = bytes(payload)
+    if len(b) > MAX_PAYLOAD:
+        raise ProtoError(f"{name}: payload of {len(b)} bytes exceeds {MAX_PAYLOAD}")
+    try:
+        return msgpack.unpackb(b, raw=False, strict_map_key=True,
+                               max_bin_len=MAX_PAYLOAD, max_str_len=1 << 20)
+    except Exception as e:  # msgpack raises several exception types
+        raise ProtoError(f"{name}: not valid msgpack ({type(e).__name__}: {e})") from None
+
+
+def message(cls: type[T]) -> type[T]:
+    """Class decorator: make a Message subclass a dataclass from its FIELDS."""
+    ann = {}
+    defaults = {}
+    for f in cls.FIELDS:
+        ann[f.name] = Any
+        if not f.required:
+            defaults[f.name] = dataclasses.field(default=f.default)
+    ns = dict(cls.__dict__)
+    ns["__annotations__"] = ann
+    # required fields first for dataclass ordering
+    order = [f for f in cls.FIELDS if f.required] + [f for f in cls.FIELDS if not f.required]
+    ns["__annotations__"] = {f.name: Any for f in order}
+    for name, d in defaults.items():
+        ns[name] = d
+    new = type(cls.__name__, cls.__bases__, ns)
+    new.__module__ = cls.__module__
+    new.__qualname__ = cls.__qualname__
+    return dataclass(eq=False)(new)  # type: ignore[return-value]

@@ -1,0 +1,378 @@
+"""MCAP recording of raw bus payloads (DESIGN §1 logger, ZENOH_NOTES "MCAP").
+
+The recorder writes every payload exactly as received (one msgpack map each) into MCAP:
+
+- one channel per key expression, ``topic`` = the key, ``message_encoding`` = ``"msgpack"``,
+  schema-less (schema id 0: msgpack maps are self-describing);
+- ``log_time`` = receive time (ns), ``publish_time`` = vehicle time (ns) when the payload
+  carries one, else the receive time; ``sequence`` = per-channel message count (mod 2**32);
+- small chunks (32 KiB by default, zstd-compressed when ``zstandard`` is importable) and a
+  periodic flush + fsync: no message stays only in this process's memory for longer than
+  ``fsync_period`` seconds of the clock passed to :meth:`McapRecorder.write` /
+  :meth:`McapRecorder.tick` (the recorder reads no clock itself). A flush closes the open
+  chunk, so a SIGKILLed writer leaves a file whose complete chunks are all readable;
+- rotation: when the current file grows beyond ``max_bytes`` it is finished (summary and
+  footer written) and recording continues in the next file. Files are ``log.mcap``,
+  ``log.001.mcap``, ``log.002.mcap``, ... in ``directory``. A recorder started in a folder
+  that already holds log files never overwrites them: it continues with the next free index.
+
+:func:`read_log` reads one file or a whole mission folder back, in file order, and stops
+cleanly at a truncation (an unfinished file from a killed writer): every message in a
+complete chunk before the cut is returned.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import struct
+import zlib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Self
+
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, Message
+from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.writer import CompressionType, Writer
+
+try:  # mcap depends on zstandard; fall back to uncompressed chunks if it is missing
+    import zstandard
+
+    _COMPRESSION = CompressionType.ZSTD
+except ImportError:  # pragma: no cover - depends on the environment
+    _COMPRESSION = CompressionType.NONE
+
+log = logging.getLogger(__name__)
+
+MESSAGE_ENCODING = "msgpack"
+LIBRARY = "isobath-logger"
+_MAX_U64 = 2**64 - 1
+# bytes of MCAP framing per message record inside a chunk (opcode, length, channel, seq,
+# two times) — only used to estimate the size of the open chunk
+_MESSAGE_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
+
+
+def log_file_name(base_name: str, index: int) -> str:
+    """File name of rotation ``index``: 0 -> ``log.mcap``, 1 -> ``log.001.mcap``, ..."""
+    return f"{base_name}.mcap" if index == 0 else f"{base_name}.{index:03d}.mcap"
+
+
+def _index_pattern(base_name: str) -> re.Pattern[str]:
+    return re.compile(rf"^{re.escape(base_name)}(?:\.(\d{{3,}}))?\.mcap$")
+
+
+def log_files(directory: str | os.PathLike[str], base_name: str = "log") -> list[Path]:
+    """The rotated log files of ``base_name`` in ``directory``, in rotation order."""
+    pat = _index_pattern(base_name)
+    found: list[tuple[int, Path]] = []
+    for p in Path(directory).iterdir():
+        m = pat.match(p.name)
+        if m and p.is_file():
+            found.append((int(m.group(1)) if m.group(1) else 0, p))
+    return [p for _, p in sorted(found)]
+
+
+class McapRecorder:
+    """Records raw msgpack payloads to MCAP (see the module docstring for the format).
+
+    ``counters`` (read-only use): ``messages`` and ``bytes`` (payload bytes) recorded,
+    ``rejected`` (bad arguments to :meth:`write`), ``flushes`` (chunk closes + flush to the
+    OS), ``fsyncs``, ``files`` (files opened), ``rotations``, ``errors`` (I/O errors; they
+    are re-raised). ``key_counts`` holds the number of messages per key.
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike[str],
+        *,
+        base_name: str = "log",
+        chunk_size: int = 32 * 1024,
+        fsync_period: float = 0.5,
+        max_bytes: int = 512 * 1024 * 1024,
+    ) -> None:
+        if chunk_size <= 0:
+            raise ValueError("chunk_size must be positive")
+        if not fsync_period > 0:
+            raise ValueError("fsync_period must be positive")
+        if max_bytes <= 0:
+            raise ValueError("max_bytes must be positive")
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.base_name = base_name
+        self.chunk_size = int(chunk_size)
+        self.fsync_period = float(fsync_period)
+        self.max_bytes = int(max_bytes)
+        self.counters: dict[str, int] = {
+            "messages": 0, "bytes": 0, "rejected": 0, "flushes": 0, "fsyncs": 0,
+            "files": 0, "rotations": 0, "errors": 0,
+        }
+        self.key_counts: dict[str, int] = {}
+        self.paths: list[Path] = []  # every file this recorder wrote, in order
+        self._closed = False
+        self._stream: IO[bytes] | None = None
+        self._writer: Writer | None = None
+        self._channels: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        self._pending = 0  # estimated bytes in the open (unwritten) chunk
+        self._last_tell = 0
+        self._dirty_since: float | None = None  # clock value of the oldest unsynced write
+        existing = log_files(self.directory, base_name)
+        if existing:
+            m = _index_pattern(base_name).match(existing[-1].name)
+            assert m is not None
+            self._index = (int(m.group(1)) if m.group(1) else 0) + 1
+        else:
+            self._index = 0
+        self._open()
+
+    # ------------------------------------------------------------------ files
+    @property
+    def current_path(self) -> Path | None:
+        """The file being written (None after :meth:`close`)."""
+        return None if self._closed else self.paths[-1]
+
+    def _open(self) -> None:
+        path = self.directory / log_file_name(self.base_name, self._index)
+        try:
+            # "x": never overwrite an existing log; the stream outlives this call
+            stream = open(path, "xb")  # noqa: SIM115
+        except OSError:
+            self.counters["errors"] += 1
+            raise
+        self._stream = stream
+        self._writer = Writer(stream, chunk_size=self.chunk_size, compression=_COMPRESSION)
+        self._writer.start(profile="", library=LIBRARY)
+        self._channels = {}
+        self._pending = 0
+        self._last_tell = stream.tell()
+        self.paths.append(path)
+        self.counters["files"] += 1
+
+    def _finish_file(self) -> None:
+        assert self._writer is not None and self._stream is not None
+        try:
+            self._writer.finish()
+            self._stream.flush()
+            os.fsync(self._stream.fileno())
+            self.counters["fsyncs"] += 1
+        except OSError:
+            self.counters["errors"] += 1
+            raise
+        finally:
+            self._stream.close()
+            self._writer = None
+            self._stream = None
+        self._dirty_since = None
+
+    def _rotate(self) -> None:
+        self._finish_file()
+        self._index += 1
+        self.counters["rotations"] += 1
+        self._open()
+
+    # ------------------------------------------------------------------ sync
+    def _flush(self, fsync: bool) -> None:
+        """Close the open chunk, push everything to the OS, optionally fsync."""
+        assert self._writer is not None and self._stream is not None
+        try:
+            flush = getattr(self._writer, "flush", None)
+            if flush is not None:
+                flush()  # mcap >= 1.2: finalizes the open chunk and flushes the stream
+            else:  # pragma: no cover - older mcap
+                self._writer._Writer__finalize_chunk()  # type: ignore[attr-defined]
+                self._stream.flush()
+            self.counters["flushes"] += 1
+            if fsync:
+                os.fsync(self._stream.fileno())
+                self.counters["fsyncs"] += 1
+        except OSError:
+            self.counters["errors"] += 1
+            raise
+        self._pending = 0
+        self._last_tell = self._stream.tell()
+
+    def _maybe_sync(self, now_s: float) -> None:
+        if self._dirty_since is None:
+            return
+        # a clock that went backwards also forces a sync (the age is then unknown)
+        if now_s - self._dirty_since >= self.fsync_period or now_s < self._dirty_since:
+            self._flush(fsync=True)
+            self._dirty_since = None
+
+    # ------------------------------------------------------------------ API
+    def write(
+        self,
+        key: str,
+        payload: bytes,
+        receive_time_ns: int,
+        vehicle_time_ns: int | None,
+        now_s: float,
+    ) -> None:
+        """Record one payload received on ``key``.
+
+        ``receive_time_ns`` becomes the MCAP log_time, ``vehicle_time_ns`` (None when the
+        payload has no vehicle time) the publish_time (receive time when None; clamped to
+        the uint64 range). ``now_s`` (seconds, any monotonic clock) drives flush/fsync.
+        Raises TypeError / ValueError (counted in ``rejected``, nothing is recorded) for a
+        bad key, payload or time, and RuntimeError after :meth:`close`.
+        """
+        if self._closed:
+            raise RuntimeError("McapRecorder is closed")
+        if not isinstance(key, str):
+            self.counters["rejected"] += 1
+            raise TypeError(f"key must be a string, got {type(key).__name__}")
+        if not key:
+            self.counters["rejected"] += 1
+            raise ValueError("key must not be empty")
+        if not isinstance(payload, (bytes, bytearray, memoryview)):
+            self.counters["rejected"] += 1
+            raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+        if isinstance(receive_time_ns, bool) or not isinstance(receive_time_ns, int):
+            self.counters["rejected"] += 1
+            raise TypeError(f"receive_time_ns must be an int, got {receive_time_ns!r}")
+        if not 0 <= receive_time_ns <= _MAX_U64:
+            self.counters["rejected"] += 1
+            raise ValueError(f"receive_time_ns must be in the uint64 range, got "
+                             f"{receive_time_ns!r}")
+        if vehicle_time_ns is None:
+            publish = receive_time_ns
+        else:
+            if isinstance(vehicle_time_ns, bool) or not isinstance(vehicle_time_ns, int):
+                self.counters["rejected"] += 1
+                raise TypeError(f"vehicle_time_ns must be an int or None, got "
+                                 f"{vehicle_time_ns!r}")
+            publish = min(max(vehicle_time_ns, 0), _MAX_U64)
+        data = bytes(payload)
+        assert self._writer is not None and self._stream is not None
+        channel = self._channels.get(key)
+        if channel is None:
+            channel = self._writer.register_channel(
+                topic=key, message_encoding=MESSAGE_ENCODING, schema_id=0)
+            self._channels[key] = channel
+        seq = self._seq.get(key, 0)
+        self._seq[key] = seq + 1
+        try:
+            self._writer.add_message(channel_id=channel, log_time=receive_time_ns, data=data,
+                                     publish_time=publish, sequence=seq % 2**32)
+        except OSError:
+            self.counters["errors"] += 1
+            raise
+        self.counters["messages"] += 1
+        self.counters["bytes"] += len(data)
+        self.key_counts[key] = self.key_counts.get(key, 0) + 1
+        if self._dirty_since is None:
+            self._dirty_since = now_s
+        tell = self._stream.tell()
+        if tell != self._last_tell:  # the writer closed a chunk (this message included)
+            self._pending = 0
+            self._last_tell = tell
+        else:
+            self._pending += len(data) + len(key) + _MESSAGE_OVERHEAD
+        if tell + self._pending > self.max_bytes:
+            self._rotate()
+        else:
+            self._maybe_sync(now_s)
+
+    def tick(self, now_s: float) -> None:
+        """Periodic call (e.g. every 0.1 s): flush + fsync when the oldest unsynced
+        message is ``fsync_period`` old."""
+        if not self._closed:
+            self._maybe_sync(now_s)
+
+    def flush(self) -> None:
+        """Close the open chunk and fsync now."""
+        if not self._closed:
+            self._flush(fsync=True)
+            self._dirty_since = None
+
+    def close(self) -> None:
+        """Finish the current file (summary, footer) and close it. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._finish_file()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------- reading
+class _StrictFile:
+    """File wrapper whose short read raises EndOfFile: the mcap stream reader otherwise
+    accepts a partially written record's truncated bytes as if they were complete."""
+
+    def __init__(self, f: IO[bytes]) -> None:
+        self._f = f
+
+    def read(self, n: int = -1) -> bytes:
+        data = self._f.read(n)
+        if n is not None and n >= 0 and len(data) < n:
+            raise EndOfFile()
+        return data
+
+
+# what a truncated or damaged tail can raise inside the mcap reader
+_TAIL_ERRORS: tuple[type[BaseException], ...] = (
+    EndOfFile, McapError, CRCValidationError, struct.error, zlib.error, ValueError,
+    UnicodeDecodeError, EOFError, MemoryError,
+)
+try:
+    _TAIL_ERRORS = _TAIL_ERRORS + (zstandard.ZstdError,)  # type: ignore[name-defined]
+except NameError:  # pragma: no cover
+    pass
+
+
+def _read_file(path: Path) -> Iterator[tuple[str, bytes, int, int]]:
+    size = path.stat().st_size
+    topics: dict[int, str] = {}
+    with open(path, "rb") as f:
+        reader = StreamReader(_StrictFile(f), validate_crcs=True,
+                              record_size_limit=max(size, 1))
+        records = reader.records
+        n = 0
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                return
+            except _TAIL_ERRORS as e:
+                if isinstance(e, EndOfFile):
+                    log.info("%s: unfinished file, %d messages before the cut at byte %d",
+                             path, n, f.tell())
+                else:
+                    log.warning("%s: stopped reading at byte %d (%s: %s), %d messages read",
+                                path, f.tell(), type(e).__name__, e, n)
+                return
+            if isinstance(record, Channel):
+                topics[record.id] = record.topic
+            elif isinstance(record, Message):
+                topic = topics.get(record.channel_id)
+                if topic is None:
+                    log.warning("%s: message on unknown channel %d skipped",
+                                path, record.channel_id)
+                    continue
+                n += 1
+                yield topic, bytes(record.data), record.log_time, record.publish_time
+
+
+def read_log(
+    path: str | os.PathLike[str], *, base_name: str = "log"
+) -> Iterator[tuple[str, bytes, int, int]]:
+    """Yield ``(key, payload, log_time_ns, publish_time_ns)`` for every recorded message, in
+    file order.
+
+    ``path`` is one ``.mcap`` file, or a mission folder: then every rotated file of
+    ``base_name`` (``log.mcap``, ``log.001.mcap``, ...) in rotation order. An unfinished or
+    truncated file (a killed writer) yields every message of its complete chunks and then
+    ends without an error; a damaged record likewise ends that file (logged) and reading
+    continues with the next file.
+    """
+    p = Path(path)
+    files = log_files(p, base_name) if p.is_dir() else [p]
+    for f in files:
+        yield from _read_file(f)

@@ -1,0 +1,32 @@
+"""python -m services.mapping — owns the retained data set and the GP map of the lake bed."""
+
+from __future__ import annotations
+
+import sys
+
+from common import bus
+from services.mapping.node import MappingNode
+
+EPILOG = bus.help_epilog(
+    subscribes=["auv/V/soundings  (Soundings)"],
+    publishes=["auv/V/map/samples  (Sample, every retained sample in order, gap-free seq; BLOCK)",
+               "auv/V/map/watermark  (Watermark: latest vehicle time ingested, last seq)",
+               "auv/V/map/grid  (Grid, posterior mean/std over the area, low rate)",
+               "auv/V/map/isobath  (Isobath polylines of the estimated contour, low rate)",
+               "auv/V/health/mapping (+ /heartbeat)"],
+    serves=["auv/V/map/predict  {points: n×2} → {mean, std, seq}",
+            "auv/V/map/snapshot  [{after: seq}] → {points, depths, times, seqs, seq}"],
+    config_keys=["[gp] sigma_f, length_scale, sigma_n, retain_distance, local_radius",
+                 "[prior] line, depth_max, width", "[area] polygon", "[mission] level",
+                 "[mapping] grid_spacing, grid_period_s"],
+)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = bus.parser("python -m services.mapping", __doc__.split("—")[1].strip(), EPILOG)
+    bus.add_common_args(p)
+    return bus.serve("mapping", p.parse_args(argv), MappingNode)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

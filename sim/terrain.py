@@ -1,0 +1,449 @@
+"""Bathymetry grid for the simulator: bilinear lake bed, exact beam casting, and a
+synthetic Claytor-Lake-like dammed river valley.
+
+Terrain file (DESIGN §3.5): an `.npz` with exactly the keys `depth` (2-D, metres, positive
+down, shape len(north)×len(east); ≤ 0 or NaN is dry land), `north` and `east` (1-D,
+metres, strictly ascending, NED frame). Depth between nodes is bilinear.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+TERRAIN_KEYS = ("depth", "north", "east")
+
+
+class TerrainError(ValueError):
+    """A terrain grid or file that does not meet the DESIGN §3.5 contract."""
+
+
+def _check_axis(name: str, axis: Any) -> FloatArray:
+    a = np.asarray(axis)
+    if a.ndim != 1:
+        raise TerrainError(f"terrain '{name}' must be 1-D, got shape {a.shape}")
+    if a.shape[0] < 2:
+        raise TerrainError(f"terrain '{name}' needs at least 2 values, got {a.shape[0]}")
+    if not np.issubdtype(a.dtype, np.number) or np.iscomplexobj(a):
+        raise TerrainError(f"terrain '{name}' must be real numbers, got dtype {a.dtype}")
+    a = a.astype(float)
+    if not np.all(np.isfinite(a)):
+        raise TerrainError(f"terrain '{name}' must be finite (no NaN/inf)")
+    if not np.all(np.diff(a) > 0):
+        raise TerrainError(f"terrain '{name}' must be strictly ascending")
+    return a
+
+
+@dataclass
+class Terrain:
+    """A bathymetry grid.
+
+    north (nn,), east (ne,): node coordinates in metres, strictly ascending.
+    depth (nn, ne): metres, positive down; ≤ 0 or NaN is dry land.
+    """
+
+    north: FloatArray
+    east: FloatArray
+    depth: FloatArray
+
+    def __post_init__(self) -> None:
+        self.north = _check_axis("north", self.north)
+        self.east = _check_axis("east", self.east)
+        d = np.asarray(self.depth)
+        if d.ndim != 2:
+            raise TerrainError(f"terrain 'depth' must be 2-D, got shape {d.shape}")
+        if not np.issubdtype(d.dtype, np.number) or np.iscomplexobj(d):
+            raise TerrainError(f"terrain 'depth' must be real numbers, got dtype {d.dtype}")
+        if d.shape != (self.north.shape[0], self.east.shape[0]):
+            raise TerrainError(
+                f"terrain 'depth' shape {d.shape} must be (len(north), len(east)) = "
+                f"({self.north.shape[0]}, {self.east.shape[0]})")
+        d = d.astype(float)
+        if np.any(np.isinf(d)):
+            raise TerrainError("terrain 'depth' must not contain inf (use NaN for dry land)")
+        self.depth = d
+
+    # ------------------------------------------------------------------ files
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> Terrain:
+        """Read a terrain `.npz` (keys depth, north, east), validating it."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                missing = [k for k in TERRAIN_KEYS if k not in z.files]
+                if missing:
+                    raise TerrainError(f"terrain file {path}: missing key(s) {missing}; "
+                                       f"expected exactly {list(TERRAIN_KEYS)}, found {z.files}")
+                arrays = {k: z[k] for k in TERRAIN_KEYS}
+        except TerrainError:
+            raise
+        except (OSError, ValueError, EOFError) as exc:
+            raise TerrainError(f"terrain file {path}: cannot read as .npz ({exc})") from exc
+        try:
+            return cls(north=arrays["north"], east=arrays["east"], depth=arrays["depth"])
+        except TerrainError as exc:
+            raise TerrainError(f"terrain file {path}: {exc}") from exc
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the grid as a compressed `.npz` with exactly the keys depth, north, east."""
+        with open(path, "wb") as f:
+            np.savez_compressed(f, depth=self.depth, north=self.north, east=self.east)
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def spacing(self) -> tuple[float, float]:
+        """Median node spacing (north, east) in metres."""
+        return float(np.median(np.diff(self.north))), float(np.median(np.diff(self.east)))
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(north_min, north_max, east_min, east_max) in metres."""
+        return (float(self.north[0]), float(self.north[-1]),
+                float(self.east[0]), float(self.east[-1]))
+
+    def _cells(self, n: FloatArray, e: FloatArray
+               ) -> tuple[NDArray[np.intp], NDArray[np.intp], BoolArray]:
+        """Cell indices (i, j) containing points and whether each point is on the grid."""
+        nn, ne = self.north.shape[0], self.east.shape[0]
+        inside = ((n >= self.north[0]) & (n <= self.north[-1])
+                  & (e >= self.east[0]) & (e <= self.east[-1]))
+        i = np.clip(np.searchsorted(self.north, n, side="right") - 1, 0, nn - 2)
+        j = np.clip(np.searchsorted(self.east, e, side="right") - 1, 0, ne - 2)
+        return i, j, inside
+
+    def _bilinear(self, i: NDArray[np.intp], j: NDArray[np.intp], n: FloatArray,
+                  e: FloatArray) -> FloatArray:
+        """The bilinear polynomial of cell (i, j) evaluated at (n, e) (any shape)."""
+        n0 = self.north[i]
+        e0 = self.east[j]
+        tn = (n - n0) / (self.north[i + 1] - n0)
+        te = (e - e0) / (self.east[j + 1] - e0)
+        d = self.depth
+        d00 = d[i, j]
+        d10 = d[i + 1, j]
+        d01 = d[i, j + 1]
+        d11 = d[i + 1, j + 1]
+        return (d00 + tn * (d10 - d00)) + te * ((d01 - d00) + tn * (d11 - d10 - d01 + d00))
+
+    def depth_at(self, points: ArrayLike) -> FloatArray:
+        """Bilinear depth at points (n, 2) north/east (metres) -> (n,) metres, positive down.
+
+        NaN outside the grid, in a cell with a NaN node, or where the bed is dry (≤ 0).
+        """
+        p = np.asarray(points, dtype=float)
+        if p.ndim != 2 or p.shape[1] != 2:
+            raise ValueError(f"points must have shape (n, 2), got {p.shape}")
+        n, e = p[:, 0], p[:, 1]
+        i, j, inside = self._cells(n, e)
+        z = self._bilinear(i, j, n, e)
+        z = np.where(inside & (z > 0), z, np.nan)
+        return z
+
+    def cast_beams(self, origin: ArrayLike, directions: ArrayLike, max_range: float
+                   ) -> tuple[FloatArray, BoolArray]:
+        """First intersection of rays with the bilinear lake bed.
+
+        origin: (3,) north, east, depth of the transducer (m), or (k, 3) one per ray.
+        directions: (k, 3) NED directions (normalised here); max_range: metres.
+        Returns ranges (k,) slant range in metres along the unit direction (NaN where
+        invalid) and valid (k,) bool. Invalid: the origin is off the grid, dry or below the
+        bed; no hit within max_range; the ray leaves the grid or the water surface first;
+        or it runs into a dry (NaN) cell.
+
+        Exact up to round-off: along a ray each grid cell's bilinear bed is a quadratic in
+        the ray parameter, so the ray is split at grid lines and the first root of each
+        piece is solved in closed form.
+        """
+        u = np.atleast_2d(np.asarray(directions, dtype=float))
+        if u.ndim != 2 or u.shape[1] != 3:
+            raise ValueError(f"directions must have shape (k, 3), got {u.shape}")
+        k = u.shape[0]
+        o = np.asarray(origin, dtype=float)
+        if o.shape == (3,):
+            o = np.broadcast_to(o, (k, 3))
+        elif o.shape != (k, 3):
+            raise ValueError(f"origin must have shape (3,) or ({k}, 3), got {o.shape}")
+        ranges = np.full(k, np.nan)
+        valid = np.zeros(k, dtype=bool)
+        if k == 0:
+            return ranges, valid
+        norm = np.linalg.norm(u, axis=1)
+        ok = np.isfinite(norm) & (norm > 0) & np.all(np.isfinite(o), axis=1)
+        u = u / np.where(norm > 0, norm, 1.0)[:, None]
+        on, oe, oz = o[:, 0], o[:, 1], o[:, 2]
+        un, ue, uz = u[:, 0], u[:, 1], u[:, 2]
+
+        # origin must be over wet, finite bed and above it
+        i0, j0, inside0 = self._cells(on, oe)
+        z0 = self._bilinear(i0, j0, on, oe)
+        ok &= inside0 & np.isfinite(z0) & (oz < z0) & (float(max_range) > 0)
+
+        # parameter range: up to max_range, and not past the water surface going up
+        smax = np.full(k, float(max_range))
+        up = uz < 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_surf = np.where(up, -oz / np.where(up, uz, 1.0), np.inf)
+        smax = np.clip(np.minimum(smax, s_surf), 0.0, None)
+        ok &= smax > 0
+        if not np.any(ok):
+            return ranges, valid
+
+        sel = np.flatnonzero(ok)
+        on, oe, oz = on[sel], oe[sel], oz[sel]
+        un, ue, uz, smax = un[sel], ue[sel], uz[sel], smax[sel]
+
+        s_n = self._crossings(self.north, on, un, smax)
+        s_e = self._crossings(self.east, oe, ue, smax)
+        m = sel.shape[0]
+        s = np.concatenate([np.zeros((m, 1)), s_n, s_e, smax[:, None]], axis=1)
+        s.sort(axis=1)
+        a = s[:, :-1]
+        b = s[:, 1:]
+        mid = 0.5 * (a + b)
+        nonzero = b > a
+
+        # cell of each piece from its midpoint; the cell's polynomial at a, mid, b
+        pn_m = on[:, None] + mid * un[:, None]
+        pe_m = oe[:, None] + mid * ue[:, None]
+        ci, cj, inside = self._cells(pn_m, pe_m)
+
+        def g(sv: FloatArray) -> FloatArray:
+            pn = on[:, None] + sv * un[:, None]
+            pe = oe[:, None] + sv * ue[:, None]
+            return oz[:, None] + sv * uz[:, None] - self._bilinear(ci, cj, pn, pe)
+
+        ga, gm, gb = g(a), g(mid), g(b)
+        finite = inside & np.isfinite(ga) & np.isfinite(gm) & np.isfinite(gb)
+        blocked = nonzero & ~finite
+        # q(t) = alpha t^2 + beta t + gamma on t in [0, 1]
+        alpha = 2.0 * (ga + gb) - 4.0 * gm
+        beta = gb - ga - alpha
+        gamma = ga
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tv = -beta / (2.0 * alpha)
+            graze = (alpha < 0) & (tv > 0) & (tv < 1) & (gamma + tv * (beta + alpha * tv) >= 0)
+        hit = nonzero & finite & ((gb >= 0) | (ga >= 0) | graze)
+        event = hit | blocked
+        has = event.any(axis=1)
+        first = np.argmax(event, axis=1)
+        rows = np.arange(m)
+        is_hit = has & hit[rows, first]
+        if not np.any(is_hit):
+            return ranges, valid
+        r = rows[is_hit]
+        f = first[is_hit]
+        t = _first_root(alpha[r, f], beta[r, f], gamma[r, f])
+        s_hit = a[r, f] + t * (b[r, f] - a[r, f])
+        ranges[sel[r]] = s_hit
+        valid[sel[r]] = True
+        return ranges, valid
+
+    @staticmethod
+    def _crossings(axis: FloatArray, o: FloatArray, u: FloatArray, smax: FloatArray
+                   ) -> FloatArray:
+        """Ray parameters (m, c) where rays o + s·u cross the grid lines `axis` strictly
+        inside (0, smax); padded with smax."""
+        end = o + smax * u
+        lo = np.minimum(o, end)
+        hi = np.maximum(o, end)
+        ia = np.searchsorted(axis, lo, side="right")
+        ib = np.searchsorted(axis, hi, side="left")
+        cnt = np.where(u != 0, np.clip(ib - ia, 0, None), 0)
+        c = int(cnt.max()) if cnt.size else 0
+        if c == 0:
+            return np.empty((o.shape[0], 0))
+        j = np.arange(c)[None, :]
+        idx = np.clip(ia[:, None] + j, 0, axis.shape[0] - 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sv = (axis[idx] - o[:, None]) / u[:, None]
+        sv = np.where(j < cnt[:, None], sv, smax[:, None])
+        return np.clip(sv, 0.0, smax[:, None])
+
+
+def _first_root(alpha: FloatArray, beta: FloatArray, gamma: FloatArray) -> FloatArray:
+    """Smallest root in [0, 1] of alpha t² + beta t + gamma, for pieces known to contain one
+    (gamma < 0 ≤ q(1), or a grazing pair of roots); 0 where gamma ≥ 0."""
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        disc = np.maximum(beta * beta - 4.0 * alpha * gamma, 0.0)
+        sq = np.sqrt(disc)
+        q = -0.5 * (beta + np.copysign(sq, beta))
+        r1 = np.where(alpha != 0, q / alpha, np.inf)
+        r2 = np.where(q != 0, gamma / q, np.inf)
+    tol = 1e-9
+    c1 = np.where((r1 >= -tol) & (r1 <= 1 + tol), r1, np.inf)
+    c2 = np.where((r2 >= -tol) & (r2 <= 1 + tol), r2, np.inf)
+    t = np.minimum(c1, c2)
+    # a piece flagged as a hit always has a root; guard round-off at the ends
+    t = np.where(np.isfinite(t), t, np.where(np.abs(r1 - 0.5) < np.abs(r2 - 0.5), r1, r2))
+    t = np.clip(np.nan_to_num(t, nan=1.0), 0.0, 1.0)
+    return np.where(gamma >= 0, 0.0, t)
+
+
+# ---------------------------------------------------------------------------------------
+# Synthetic Claytor-Lake-like terrain
+# ---------------------------------------------------------------------------------------
+
+# Rise of the bed above the thalweg against distance from the valley centreline (metres):
+# old river channel, flooded floodplain terraces, valley walls, hills.
+_RISE_D = np.array([0.0, 20.0, 45.0, 70.0, 110.0, 160.0, 230.0, 320.0, 410.0, 480.0, 550.0,
+                    680.0, 900.0, 3000.0])
+_RISE_Z = np.array([0.0, 0.4, 2.5, 5.0, 6.2, 7.5, 10.5, 15.0, 20.0, 24.5, 29.0, 36.0,
+                    45.0, 70.0])
+
+
+def _smooth_max(a: FloatArray, b: FloatArray, k: float = 1.0) -> FloatArray:
+    """Smooth maximum of a and b with softness k (same units)."""
+    m = np.maximum(a, b)
+    return m + k * np.log1p(np.exp(-np.abs(a - b) / k))
+
+
+def _polyline_signed_distance(px: FloatArray, py: FloatArray, line: FloatArray
+                              ) -> tuple[FloatArray, NDArray[np.intp]]:
+    """Signed distance (positive to the right of the direction of travel) from points to a
+    densely sampled polyline (m, 2), and the index of the nearest vertex."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(line)
+    d, idx = tree.query(np.stack([px, py], axis=1))
+    tang = np.gradient(line, axis=0)
+    tang /= np.linalg.norm(tang, axis=1)[:, None]
+    # right of heading (cos h, sin h) in (n, e) is (-sin h, cos h)
+    right = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+    rel_n = px - line[idx, 0]
+    rel_e = py - line[idx, 1]
+    side = np.sign(rel_n * right[idx, 0] + rel_e * right[idx, 1])
+    side[side == 0] = 1.0
+    return d * side, idx
+
+
+def generate_claytor(seed: int = 690, spacing: float = 4.0,
+                     north_range: tuple[float, float] = (-1000.0, 1000.0),
+                     east_range: tuple[float, float] = (-800.0, 800.0),
+                     axis_heading_deg: float = 20.0, dam_depth: float = 26.5,
+                     head_depth: float = 21.5, n_coves: int | None = None) -> Terrain:
+    """A dammed river valley like Claytor Lake, reproducible from `seed`.
+
+    The flooded valley runs roughly along `axis_heading_deg` (from north, clockwise) through
+    the origin, where the reach is straight for about ±350 m; its meandering old river
+    channel is `head_depth`..`dam_depth` metres deep (deepest at the dam near the south edge,
+    where the valley narrows), with floodplain terraces, banks rising to dry land (negative
+    depth, i.e. elevation) towards the east and west edges, and side coves (drowned
+    tributaries) outside the straight reach (along-valley -270..390 m is kept clear).
+    Grid: `spacing` metres over north_range × east_range. Maximum depth stays below 30 m.
+    """
+    from scipy.interpolate import PchipInterpolator
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(seed)
+    north = np.arange(north_range[0], north_range[1] + 0.5 * spacing, spacing)
+    east = np.arange(east_range[0], east_range[1] + 0.5 * spacing, spacing)
+    gn, ge = np.meshgrid(north, east, indexing="ij")
+    shape = gn.shape
+    px, py = gn.ravel(), ge.ravel()
+
+    th = math.radians(axis_heading_deg)
+    ax = np.array([math.cos(th), math.sin(th)])
+    cr = np.array([-math.sin(th), math.cos(th)])  # right of the valley axis
+
+    # meandering centreline, straight through the origin
+    ds = 2.0
+    u = np.arange(-2500.0, 2500.0 + ds, ds)
+    lam = np.array([1800.0, 950.0, 520.0]) * rng.uniform(0.85, 1.15, 3)
+    amp = np.array([200.0, 70.0, 18.0]) * rng.uniform(0.8, 1.2, 3)
+    phi = rng.uniform(0, 2 * np.pi, 3)
+    taper = 1.0 - np.exp(-(u / 480.0) ** 4)
+    v = taper * np.sum(amp[:, None] * np.sin(2 * np.pi * u[None, :] / lam[:, None]
+                                             + phi[:, None]), axis=0)
+    centre = u[:, None] * ax[None, :] + v[:, None] * cr[None, :]
+
+    # dam across the valley near the south edge
+    u_dam = north_range[0] / math.cos(th) + 160.0
+    k_dam = int(np.argmin(np.abs(u - u_dam)))
+    p_dam = centre[k_dam]
+    t_dam = ax
+
+    # thalweg depth: deepest at the dam, shallower upstream, gentle undulation
+    dc = dam_depth - (dam_depth - head_depth) * np.clip((u - u_dam) / 1900.0, 0.0, 1.2)
+    dc += 0.6 * np.sin(2 * np.pi * u / rng.uniform(350, 500) + rng.uniform(0, 2 * np.pi))
+
+    # valley width scale on each side, varying along the valley
+    # (nearly constant along the straight reach at the origin)
+    tw = 0.25 + 0.75 * taper
+    wr = 1.0 + 0.12 * tw * np.sin(2 * np.pi * u / rng.uniform(1100, 1500) + rng.uniform(0, 6.3))
+    wl = 1.0 + 0.12 * tw * np.sin(2 * np.pi * u / rng.uniform(1100, 1500) + rng.uniform(0, 6.3))
+    # outer banks of bends are steeper: the large meanders' curvature narrows the outer side
+    curv = -taper * np.sum((amp[:2] * (2 * np.pi / lam[:2]) ** 2)[:, None]
+                           * np.sin(2 * np.pi * u[None, :] / lam[:2, None] + phi[:2, None]),
+                           axis=0)
+    bend = np.clip(curv * 60.0, -0.2, 0.2)
+    wr = wr * (1.0 + bend)
+    wl = wl * (1.0 - bend)
+    # dams are built where the valley narrows
+    gorge = 1.0 - 0.4 * np.exp(-(((u - u_dam) / 320.0) ** 2))
+    wr = wr * gorge
+    wl = wl * gorge
+
+    rise = PchipInterpolator(_RISE_D, _RISE_Z, extrapolate=True)
+    sd, idx = _polyline_signed_distance(px, py, centre)
+    w = np.where(sd >= 0, wr[idx], wl[idx])
+    depth = dc[idx] - rise(np.abs(sd) / w)
+
+    # side coves: drowned tributary valleys, away from the straight reach at the origin
+    if n_coves is None:
+        n_coves = int(rng.integers(3, 6))
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    used: list[float] = []
+    for _ in range(n_coves):
+        for _try in range(100):
+            ut = float(rng.uniform(u_dam + 230.0, north_range[1] / math.cos(th) - 100.0))
+            if abs(ut - 60.0) > 330.0 and all(abs(ut - x) > 250.0 for x in used):
+                break
+        else:
+            break
+        used.append(ut)
+        kt = int(np.argmin(np.abs(u - ut)))
+        tang = centre[min(kt + 1, len(u) - 1)] - centre[max(kt - 1, 0)]
+        tang /= np.linalg.norm(tang)
+        right = np.array([-tang[1], tang[0]])
+        # 60-90 degrees off the valley axis, up- or downstream
+        ang = math.radians(rng.uniform(60.0, 90.0))
+        dirv = (math.cos(ang) * float(rng.choice([-1.0, 1.0])) * tang
+                + math.sin(ang) * side * right)
+        dirv /= np.linalg.norm(dirv)
+        perp = np.array([-dirv[1], dirv[0]])
+        # reaches 250-450 m past the main shore (about 480 m from the centreline)
+        length = 480.0 / math.sin(ang) + float(rng.uniform(250.0, 450.0))
+        sv = np.arange(0.0, length + 400.0, ds)
+        wig = (rng.uniform(25.0, 60.0) * np.sin(2 * np.pi * sv / rng.uniform(250, 420)
+                                                 + rng.uniform(0, 6.3))
+               * np.clip(sv / 150.0, 0, 1))
+        line = centre[kt][None, :] + sv[:, None] * dirv[None, :] + wig[:, None] * perp[None, :]
+        d_mouth = float(rng.uniform(0.6, 0.75)) * float(dc[kt])
+        dcov = d_mouth * (1.0 - (sv / length) ** 1.6)
+        wt = float(rng.uniform(80.0, 130.0))
+        sdc, idc = _polyline_signed_distance(px, py, line)
+        cove = dcov[idc] - 12.0 * (np.abs(sdc) / wt) ** 1.5
+        depth = _smooth_max(depth, cove, 0.8)
+        side = -side
+
+    # bottom roughness: broad undulation and small-scale relief
+    f1 = gaussian_filter(rng.standard_normal(shape), 40.0 / spacing, mode="reflect")
+    f2 = gaussian_filter(rng.standard_normal(shape), 12.0 / spacing, mode="reflect")
+    f1 /= f1.std()
+    f2 /= f2.std()
+    depth = depth.reshape(shape) + 0.9 * f1 + 0.3 * f2
+
+    # the dam: a straight wall across the valley, dry downstream
+    along = (gn - p_dam[0]) * t_dam[0] + (ge - p_dam[1]) * t_dam[1]
+    depth = np.minimum(depth, 0.45 * along - 2.0)
+
+    depth = np.clip(depth, -10.0, 29.5)
+    depth = gaussian_filter(depth, 1.0, mode="nearest")
+    return Terrain(north=north, east=east, depth=depth)
