@@ -123,7 +123,9 @@ def _quality(area: Area, states: list[State], mission: int, horizon: int, budget
 
 def _epochs(area: Area, start: State, mission: int, horizon: int, iterations: int,
             seed: int, name: str) -> None:
+    """A receding-horizon mission with the stand-in objective (anticipated = realized)."""
     obj = CoverageObjective(area)
+    obj.visit(np.array([start.point]))
     pl = make_planner(name, horizon=horizon)
     prev = None
     s = start
@@ -131,15 +133,17 @@ def _epochs(area: Area, start: State, mission: int, horizon: int, iterations: in
     its = 0
     held = True
     realized = 0.0
-    bound0 = None
+    certified = 0.0
+    bound0 = 0.0
     for k in range(mission):
         t = time.perf_counter()
         res = pl.plan(s, k, mission, obj, area, prev, np.random.default_rng([seed, k]),
                       Budget(iterations=iterations))
         times.append(time.perf_counter() - t)
         its += res.iterations
-        if bound0 is None:
+        if k == 0:
             bound0 = res.lawnmower_value
+        certified = max(certified, realized + res.lawnmower_value)
         held &= res.chosen_value >= res.lawnmower_value and (
             res.remainder_value is None or res.chosen_value >= res.remainder_value)
         nxt = res.path[0]
@@ -147,9 +151,10 @@ def _epochs(area: Area, start: State, mission: int, horizon: int, iterations: in
         obj.visit(np.array([nxt.point]))
         prev, s = res, nxt
     tt = sorted(times)
-    print(f"  {name:9s} {mission} epochs, budget {iterations}: epoch median {1e3 * tt[len(tt) // 2]:7.1f}"
-          f" ms, p95 {1e3 * tt[int(0.95 * (len(tt) - 1))]:7.1f} ms, max {1e3 * tt[-1]:7.1f} ms; "
-          f"{its / sum(times):7.0f} it/s; realized {realized:7.2f} vs B_l(s_0) {bound0:7.2f}; "
+    med, p95, mx = 1e3 * tt[len(tt) // 2], 1e3 * tt[int(0.95 * (len(tt) - 1))], 1e3 * tt[-1]
+    rate = f"{its / sum(times):6.0f} it/s" if its else "     - it/s"
+    print(f"  {name:9s} epoch median {med:6.1f} ms, p95 {p95:6.1f}, max {mx:6.1f}; {rate}; "
+          f"J {realized:6.1f}, B_l(s_0) {bound0:6.1f}, certified {certified:6.1f}; "
           f"hypotheses held: {held}")
 
 
@@ -164,11 +169,10 @@ def main(argv: list[str] | None = None) -> None:
     print(f"area: {area!r}; stand-in objective: CoverageObjective (10 m cells, R = 25 m)")
 
     mission = 40 if args.quick else 100
-    print(f"\nreceding-horizon run from {tuple(round(x, 2) for x in start)}, horizon 5, "
-          f"default budget (300 iterations)")
+    print(f"\nreceding-horizon mission of {mission} steps from "
+          f"{tuple(round(x, 2) for x in start)}, horizon 5, default budget (300 iterations)")
     for name in ("mcts-tr", "mcts", "lawnmower"):
-        _epochs(area, start, mission if name != "lawnmower" else mission, 5, 300, args.seed,
-                name)
+        _epochs(area, start, mission, 5, 300, args.seed, name)
 
     # a single epoch at several budgets: wall time and iterations/s
     print("\nsingle epoch at k = 0, 100 steps to go, horizon 5")

@@ -74,7 +74,8 @@ class Area:
         if len(p) < 3:
             raise ValueError("polygon: needs at least 3 distinct vertices")
         k = len(p)
-        signed = 0.5 * float(np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]))
+        nxt = np.roll(p, -1, axis=0)
+        signed = 0.5 * float(np.sum(p[:, 0] * nxt[:, 1] - nxt[:, 0] * p[:, 1]))
         if abs(signed) <= 1e-12 * max(1.0, float(np.ptp(p)) ** 2):
             raise ValueError("polygon: zero area")
         for i in range(k):
@@ -95,7 +96,7 @@ class Area:
         self._edges: list[tuple[float, float, float, float, float, float, float]] = [
             (float(a[0]), float(a[1]), float(b[0]), float(b[1]), float(b[0] - a[0]),
              float(b[1] - a[1]), float((b[0] - a[0]) ** 2 + (b[1] - a[1]) ** 2))
-            for a, b in zip(self._p, self._q)
+            for a, b in zip(self._p, self._q, strict=True)
         ]
         # edges with their bounding boxes inflated by tol, for the segment quick reject
         self._edges_bb = [
@@ -146,7 +147,7 @@ class Area:
     def _contains1(self, x: float, y: float) -> bool:
         """Scalar `contains` for one point (pure Python, fast for small polygons)."""
         inside = False
-        for px, py, qx, qy, ex, ey, _ in self._edges:
+        for px, py, _, qy, ex, ey, _ in self._edges:
             if (py > y) != (qy > y):
                 if x < px + (y - py) * ex / ey:
                     inside = not inside
@@ -172,7 +173,13 @@ class Area:
         """True when the whole segment a (2,) → b (2,) [north, east] is inside the area."""
         ax, ay = float(a[0]), float(a[1])  # type: ignore[index]
         bx, by = float(b[0]), float(b[1])  # type: ignore[index]
-        if not self._contains1(ax, ay) or not self._contains1(bx, by):
+        if not self._contains1(ax, ay):
+            return False
+        return self._segment_from_inside(ax, ay, bx, by)
+
+    def _segment_from_inside(self, ax: float, ay: float, bx: float, by: float) -> bool:
+        """`segment_inside` for a segment whose start (ax, ay) is known to be inside."""
+        if not self._contains1(bx, by):
             return False
         dx = bx - ax
         dy = by - ay

@@ -30,8 +30,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "vehicle": {"start": None, "speed": 1.6, "depth": 2.0},
     "sim": {"terrain": "", "clock": "lockstep", "dvl_rate": 10.0, "janus_deg": 30.0,
             "azimuths_deg": [45.0, 135.0, 225.0, 315.0], "seed": 0, "max_range": 80.0,
-            "range_noise": 0.05, "nav_drift": 0.0, "heading_noise_deg": 0.0,
-            "attitude_deg": 0.5},
+            "range_noise": 0.05, "nav_drift": 0.02, "heading_noise_deg": 0.1,
+            "attitude_deg": 1.0, "dropout_prob": 0.01},
     "mapping": {"journal": "", "grid_spacing": 10.0, "grid_period_s": 10.0},
     "logger": {"chunk_size": 32768, "fsync_period_s": 0.5, "max_bytes": 512 * 1024 * 1024},
 }
@@ -141,8 +141,10 @@ def validate(cfg: dict[str, Any], *, base_dir: Path | None = None) -> dict[str, 
                           "(e.g. x10)")
     for k in ("dvl_rate", "janus_deg", "max_range"):
         sm[k] = _num("sim", k, sm[k], positive=True)
-    for k in ("range_noise", "nav_drift", "heading_noise_deg", "attitude_deg"):
+    for k in ("range_noise", "nav_drift", "heading_noise_deg", "attitude_deg", "dropout_prob"):
         sm[k] = _num("sim", k, sm[k], nonneg=True)
+    if sm["dropout_prob"] > 1:
+        raise ConfigError(f"[sim] dropout_prob: must be in [0, 1], got {sm['dropout_prob']}")
     if not isinstance(sm["azimuths_deg"], list) or len(sm["azimuths_deg"]) != 4:
         raise ConfigError("[sim] azimuths_deg: expected 4 beam azimuths in degrees")
     sm["azimuths_deg"] = [_num("sim", "azimuths_deg", a) for a in sm["azimuths_deg"]]

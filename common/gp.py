@@ -270,38 +270,41 @@ class SampleSet:
     def neighbour_pairs(
         self, queries: np.ndarray, radius: float
     ) -> tuple[np.ndarray, np.ndarray]:
-        """All (query, sample) pairs with ``|q - p| <= radius``.
+        """All (query, sample) index pairs with ``|q - p| <= radius``.
 
-        queries (q, 2) m. Returns ``(qi, si)`` int arrays, sorted by query then sample index.
+        queries (q, 2) m. Returns ``(qi, si)`` int arrays sorted by query, then by sample
+        index (a canonical order: it does not depend on how the index was built).
         """
-        q = np.asarray(queries, dtype=float).reshape(-1, 2)
+        q = np.ascontiguousarray(np.asarray(queries, dtype=float).reshape(-1, 2))
         k = self._k
-        if k == 0 or len(q) == 0:
-            e = np.empty(0, dtype=np.intp)
-            return e, e.copy()
+        nq = len(q)
+        empty = np.empty(0, dtype=np.intp)
+        if k == 0 or nq == 0:
+            return empty, empty.copy()
         tree, tk = self._index()
         parts_q: list[np.ndarray] = []
         parts_s: list[np.ndarray] = []
         if tree is not None and tk:
-            lists = tree.query_ball_point(q, radius, return_sorted=False)
-            counts = np.fromiter(map(len, lists), dtype=np.intp, count=len(q))
-            total = int(counts.sum())
-            if total:
-                flat = np.fromiter(_chain(lists), dtype=np.intp, count=total)
-                parts_q.append(np.repeat(np.arange(len(q)), counts))
-                parts_s.append(flat)
+            if nq >= 32:
+                res = cKDTree(q).sparse_distance_matrix(tree, radius, output_type="ndarray")
+                parts_q.append(res["i"].astype(np.intp))
+                parts_s.append(res["j"].astype(np.intp))
+            else:
+                lists = tree.query_ball_point(q, radius, return_sorted=False)
+                for i, lst in enumerate(lists):
+                    if lst:
+                        parts_q.append(np.full(len(lst), i, dtype=np.intp))
+                        parts_s.append(np.asarray(lst, dtype=np.intp))
         if tk < k:
-            tail = self._pts[tk:k]
-            d2 = _sqdist(q, tail)
+            d2 = _sqdist(q, self._pts[tk:k])
             qi, sj = np.nonzero(d2 <= radius * radius)
-            parts_q.append(qi)
-            parts_s.append(sj + tk)
+            parts_q.append(qi.astype(np.intp))
+            parts_s.append(sj.astype(np.intp) + tk)
         if not parts_q:
-            e = np.empty(0, dtype=np.intp)
-            return e, e.copy()
+            return empty, empty.copy()
         qi = np.concatenate(parts_q)
         si = np.concatenate(parts_s)
-        order = np.lexsort((si, qi))
+        order = np.argsort(qi * k + si)
         return qi[order], si[order]
 
     def neighbours(self, queries: np.ndarray, radius: float) -> list[np.ndarray]:
@@ -315,24 +318,46 @@ class SampleSet:
         return [si[bounds[i] : bounds[i + 1]] for i in range(len(q))]
 
 
-def _chain(lists):  # type: ignore[no-untyped-def]
-    for x in lists:
-        yield from x
-
-
 # --------------------------------------------------------------------------------------------
 # Local GP
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass
-class _Neighbourhoods:
-    """Neighbour structure of a batch of queries: query ``i`` uses samples
-    ``si[start[i]:start[i+1]]`` (ascending), ``counts = diff(start)``."""
+def _ragged_positions(owner: np.ndarray, n_owner: int) -> tuple[np.ndarray, np.ndarray]:
+    """For items grouped by ``owner`` (sorted), their counts per owner and their position
+    within the owner's group. Returns ``(counts (n_owner,), pos (len(owner),))``."""
+    counts = np.bincount(owner, minlength=n_owner).astype(np.intp)
+    start = np.zeros(n_owner + 1, dtype=np.intp)
+    np.cumsum(counts, out=start[1:])
+    pos = np.arange(len(owner), dtype=np.intp) - start[owner]
+    return counts, pos
 
-    counts: np.ndarray
-    start: np.ndarray
-    si: np.ndarray
+
+def _sqdist_stack(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared distances (G, n, m) between stacked points a (G, n, 2) and b (G, m, 2)."""
+    dn = a[:, :, None, 0] - b[:, None, :, 0]
+    de = a[:, :, None, 1] - b[:, None, :, 1]
+    dn *= dn
+    de *= de
+    dn += de
+    return dn
+
+
+def _trsm_lower(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Batched forward substitution: ``X = L^-1 B`` for lower-triangular L (G, n, n) and
+    B (G, n, m); returns X (G, n, m). One vectorized step per row (numpy has no batched
+    triangular solve)."""
+    n = L.shape[1]
+    X = np.empty(B.shape)
+    if n == 0:
+        return X
+    X[:, 0] = B[:, 0] / L[:, 0, 0, None]
+    for i in range(1, n):
+        acc = np.matmul(L[:, i : i + 1, :i], X[:, :i])[:, 0]
+        np.subtract(B[:, i], acc, out=acc)
+        acc /= L[:, i, i, None]
+        X[:, i] = acc
+    return X
 
 
 class LocalGP:
@@ -344,10 +369,11 @@ class LocalGP:
     samples are used by the next call.
     """
 
-    # Spatial chunk (m) for sharing kernel values between nearby queries.
-    _CHUNK = 100.0
-    # Cap on the elements of one stacked matrix batch (memory bound, ~64 MB of float64).
-    _MAX_BATCH_ELEMS = 8_000_000
+    # Stacked-matrix sizes are rounded up to a multiple of this (fewer LAPACK batches).
+    _BUCKET = 4
+    # Cap on the elements of one stacked batch (memory bound: 8e6 float64 = 64 MB).
+    _MAX_BATCH_ELEMS = 4_000_000
+    _TILE_BUCKET = 4
 
     def __init__(self, params: GPParams, prior: PriorLine, samples: SampleSet) -> None:
         if not (params.sigma_f > 0 and params.length_scale > 0 and params.sigma_n > 0):
@@ -357,11 +383,17 @@ class LocalGP:
         self.params = params
         self.prior = prior
         self.samples = samples
-        self._sf2 = params.sigma_f**2
-        self._sn2 = params.sigma_n**2
-        self._g = -0.5 / params.length_scale**2
+        self._sf2 = float(params.sigma_f) ** 2
+        self._sn2 = float(params.sigma_n) ** 2
+        self._g = -0.5 / float(params.length_scale) ** 2
         self._radius = float(params.local_radius)
+        # A padding point: its kernel with any real point underflows to exactly 0.
+        self._far = 1e9 + 1e6 * float(params.length_scale)
         self._resid = np.empty(0)
+        self._resid_src: tuple[int, int] = (-1, -1)
+        self._tile = min(15.0, max(self._radius / 3.0, 1.0))
+        self._cache: dict[bytes, tuple[float, float, np.ndarray]] = {}
+        self._cache_tag: tuple[int, int] = (-1, -1)
 
     # ---- helpers -------------------------------------------------------------------------
     def kernel(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -369,107 +401,387 @@ class LocalGP:
         return se_kernel(a, b, self.params)
 
     def residuals(self) -> np.ndarray:
-        """``depth - prior(point)`` of every retained sample (k,), computed incrementally."""
+        """``depth - prior(point)`` of every retained sample, (k,); updated incrementally."""
         k = len(self.samples)
         have = len(self._resid)
-        if have > k:  # a different (shorter) sample set was swapped in
+        if self._resid_src[0] != id(self.samples) or have > k:
             have = 0
             self._resid = np.empty(0)
         if have < k:
-            pts = self.samples.points[have:k]
-            new = self.samples.depths[have:k] - self.prior(pts)
+            new = self.samples.depths[have:k] - self.prior(self.samples.points[have:k])
             self._resid = np.concatenate([self._resid[:have], new])
+            self._resid_src = (id(self.samples), k)
         return self._resid
 
-    def _neighbourhoods(self, q: np.ndarray) -> _Neighbourhoods:
-        qi, si = self.samples.neighbour_pairs(q, self._radius)
-        counts = np.bincount(qi, minlength=len(q)).astype(np.intp)
-        start = np.zeros(len(q) + 1, dtype=np.intp)
-        np.cumsum(counts, out=start[1:])
-        return _Neighbourhoods(counts, start, si)
+    def _kexp(self, d2: np.ndarray) -> np.ndarray:
+        """Kernel from squared distances, in place."""
+        d2 *= self._g
+        np.exp(d2, out=d2)
+        d2 *= self._sf2
+        return d2
 
-    def _groups(self, nb: _Neighbourhoods, q: np.ndarray) -> list[np.ndarray]:
-        """Queries with neighbours, grouped by neighbourhood size, each group split so that its
-        stacked matrices stay under the memory cap. Returns a list of query-index arrays."""
-        counts = nb.counts
-        has = np.nonzero(counts)[0]
+    def _buckets(self, sizes: np.ndarray, bucket: int | None = None) -> list[tuple[int, np.ndarray]]:
+        """Group item indices with ``sizes > 0`` by ``sizes`` rounded up to a multiple of
+        ``_BUCKET``, split to respect the memory cap. Returns ``[(padded_size, items)]``."""
+        has = np.nonzero(sizes > 0)[0]
         if len(has) == 0:
             return []
-        order = has[np.argsort(counts[has], kind="stable")]
-        c = counts[order]
-        cuts = np.nonzero(np.diff(c))[0] + 1
-        out: list[np.ndarray] = []
-        for g in np.split(order, cuts):
-            n = int(counts[g[0]])
-            per = max(1, self._MAX_BATCH_ELEMS // ((n + 4) * (n + 4)))
+        b = bucket or self._BUCKET
+        padded = -(-sizes[has] // b) * b
+        order = np.argsort(padded, kind="stable")
+        has = has[order]
+        padded = padded[order]
+        cuts = np.nonzero(np.diff(padded))[0] + 1
+        out: list[tuple[int, np.ndarray]] = []
+        for g, p in zip(np.split(has, cuts), np.split(padded, cuts)):
+            n = int(p[0])
+            per = max(1, self._MAX_BATCH_ELEMS // ((n + 2) * (n + 2)))
             for s in range(0, len(g), per):
-                out.append(g[s : s + per])
+                out.append((n, g[s : s + per]))
         return out
 
-    def _data_matrices(
-        self, q: np.ndarray, nb: _Neighbourhoods, qs: np.ndarray, extra: int
+    # ---- the exact engine ----------------------------------------------------------------
+    def _solve(
+        self,
+        q: np.ndarray,
+        s_owner: np.ndarray,
+        s_idx: np.ndarray,
+        f_owner: np.ndarray | None = None,
+        f_pts: np.ndarray | None = None,
+        bucket: int | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Stacked bordered matrices for the queries ``qs`` (all with the same count n).
+        """Exact local posterior at each query, by one bordered Cholesky per query.
 
-        Returns ``(M, rows, X)``: M (B, n+extra, n+extra) with the noisy data covariance
-        ``K_SS + s_n^2 I`` in the leading n x n block (the rest uninitialised), rows (B, n)
-        sample indices, X (B, n, 2) their coordinates.
+        q (Q, 2) queries. Data of query ``i``: samples ``s_idx[s_owner == i]`` (both sorted by
+        owner; sample order within an owner is kept). Optional fantasy observations: points
+        ``f_pts[f_owner == i]`` (m, (F, 2); sorted by owner), noise sigma_n, no depth.
+
+        For each query the matrix ``[[A, ., .], [r^T, d_r, .], [k^T, 0, d_k]]`` with
+        ``A = K + s_n^2 I`` over [samples, fantasy, padding] is factorized; its last two rows
+        give ``z = L^-1 r`` and ``v = L^-1 k``. Because the samples come first, the prefixes
+        over the samples give the data-only posterior. Padding uses a far point whose kernel
+        with every real point is exactly 0, so it changes nothing.
+
+        Returns ``(mean_data (Q,), var_data (Q,), var_with_fantasy (Q,))`` (latent variances).
         """
-        n = int(nb.counts[qs[0]])
-        rows = nb.si[nb.start[qs][:, None] + np.arange(n)]
-        X = self.samples.points[rows]
-        M = np.empty((len(qs), n + extra, n + extra))
-        A = M[:, :n, :n]
-        dn = X[:, :, None, 0] - X[:, None, :, 0]
-        de = X[:, :, None, 1] - X[:, None, :, 1]
-        np.multiply(dn, dn, out=A)
-        A += de * de
-        A *= self._g
-        np.exp(A, out=A)
-        A *= self._sf2
-        d = np.arange(n)
-        A[:, d, d] += self._sn2
-        return M, rows, X
-
-    def _cross(self, X: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """Kernel between stacked points X (B, n, 2) and one point per stack p (B, 2): (B, n)."""
-        dn = X[:, :, 0] - p[:, None, 0]
-        de = X[:, :, 1] - p[:, None, 1]
-        return self._sf2 * np.exp((dn * dn + de * de) * self._g)
-
-    # ---- prediction ----------------------------------------------------------------------
-    def _posterior(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Data-only posterior mean (Q,) and latent variance (Q,) at q (Q, 2)."""
         Q = len(q)
-        mean = self.prior(q) if Q else np.empty(0)
-        var = np.full(Q, self._sf2)
-        if Q == 0 or len(self.samples) == 0:
-            return mean, var
-        resid = self.residuals()
-        nb = self._neighbourhoods(q)
         sf2, sn2 = self._sf2, self._sn2
-        for qs in self._groups(nb, q):
-            n = int(nb.counts[qs[0]])
-            M, rows, X = self._data_matrices(q, nb, qs, 2)
-            r = resid[rows]
-            kq = self._cross(X, q[qs])
-            # [S, r, q] bordering; diagonal terms bound the Schur complements away from 0.
+        mean = self.prior(q) if Q else np.empty(0)
+        var_d = np.full(Q, sf2)
+        var_f = np.full(Q, sf2)
+        if Q == 0:
+            return mean, var_d, var_f
+        resid = self.residuals()
+        pts = self.samples.points
+        ns, s_pos = _ragged_positions(s_owner, Q)
+        if f_owner is None or f_pts is None or len(f_owner) == 0:
+            nf = np.zeros(Q, dtype=np.intp)
+            f_owner = np.empty(0, dtype=np.intp)
+            f_pos = np.empty(0, dtype=np.intp)
+            f_pts = np.empty((0, 2))
+        else:
+            nf, f_pos = _ragged_positions(f_owner, Q)
+        # Bucket slot of every query, for the scatters below.
+        slot = np.empty(Q, dtype=np.intp)
+        which = np.full(Q, -1, dtype=np.intp)
+        buckets = self._buckets(ns + nf, bucket)
+        for bi, (_, qs) in enumerate(buckets):
+            which[qs] = bi
+            slot[qs] = np.arange(len(qs))
+        s_b = which[s_owner]
+        f_b = which[f_owner]
+        for bi, (n, qs) in enumerate(buckets):
+            B = len(qs)
+            sel_s = s_b == bi
+            sel_f = f_b == bi
+            X = np.full((B, n, 2), self._far)
+            r = np.zeros((B, n))
+            so = slot[s_owner[sel_s]]
+            sp = s_pos[sel_s]
+            si = s_idx[sel_s]
+            X[so, sp] = pts[si]
+            r[so, sp] = resid[si]
+            fo = f_owner[sel_f]
+            X[slot[fo], ns[fo] + f_pos[sel_f]] = f_pts[sel_f]
+            qq = q[qs]
+            M = np.empty((B, n + 2, n + 2))
+            A = M[:, :n, :n]
+            dn = X[:, :, None, 0] - X[:, None, :, 0]
+            de = X[:, :, None, 1] - X[:, None, :, 1]
+            np.multiply(dn, dn, out=A)
+            A += de * de
+            self._kexp(A)
+            d = np.arange(n)
+            A[:, d, d] += sn2
+            dn = X[:, :, 0] - qq[:, None, 0]
+            de = X[:, :, 1] - qq[:, None, 1]
+            kq = self._kexp(dn * dn + de * de)
             rr = np.einsum("bi,bi->b", r, r) / sn2
             M[:, n, :n] = r
             M[:, :n, n] = r
-            M[:, n, n] = rr + 1.0
             M[:, n + 1, :n] = kq
             M[:, :n, n + 1] = kq
-            M[:, n + 1, n] = 0.0
-            M[:, n, n + 1] = 0.0
+            M[:, n, n] = rr + 1.0
             M[:, n + 1, n + 1] = sf2 * (1.0 + rr) + 1.0
+            M[:, n, n + 1] = 0.0
+            M[:, n + 1, n] = 0.0
             L = np.linalg.cholesky(M)
             z = L[:, n, :n]
             v = L[:, n + 1, :n]
-            mean[qs] += np.einsum("bi,bi->b", v, z)
-            var[qs] = sf2 - np.einsum("bi,bi->b", v, v)
+            v2 = v * v
+            # Data-only: the prefix over each query's own samples (z is 0 past r's support
+            # only within the samples; mask the rest).
+            in_s = np.arange(n)[None, :] < ns[qs][:, None]
+            mean[qs] += np.einsum("bi,bi->b", np.where(in_s, v, 0.0), z)
+            var_d[qs] = sf2 - np.einsum("bi,bi->b", v2, in_s)
+            var_f[qs] = sf2 - v2.sum(axis=1)
+        return mean, var_d, var_f
+
+    def _tiled(self, q: np.ndarray, tile: float) -> tuple[np.ndarray, np.ndarray]:
+        """Exact data-only posterior mean (Q,) and latent variance (Q,) at q (Q, 2), sharing
+        work between nearby queries.
+
+        Queries are binned into square tiles of side ``tile``. In a tile, the samples in every
+        query's neighbourhood form the *core* C; those in some but not all form the *annulus*
+        A. One bordered Cholesky per tile of ``[[K_CC + s_n^2 I], [K_AC], [r_C^T], [K_TC]]``
+        conditions everything on the core; each query then adds only its own part of the
+        annulus, rho, through the Schur complement ``K_AA + s_n^2 I - W W^T`` (one small
+        bordered Cholesky per query). Block Gaussian elimination: the result is the exact GP
+        on each query's own neighbourhood.
+        """
+        Q = len(q)
+        sf2, sn2, R = self._sf2, self._sn2, self._radius
+        mean = self.prior(q)
+        var = np.full(Q, sf2)
+        if Q == 0 or len(self.samples) == 0:
+            return mean, var
+        resid = self.residuals()
+        pts = self.samples.points
+        far = self._far
+        bq = self._BUCKET
+
+        # -- tiles
+        cell = np.floor(q / tile).astype(np.int64)
+        c0 = cell[:, 0] - cell[:, 0].min()
+        c1 = cell[:, 1] - cell[:, 1].min()
+        _, tid = np.unique(c0 * (int(c1.max()) + 1) + c1, return_inverse=True)
+        tid = tid.reshape(-1)
+        nt = int(tid.max()) + 1
+        qord = np.argsort(tid, kind="stable")
+        t_cnt, ql_sorted = _ragged_positions(tid[qord], nt)
+        ql = np.empty(Q, dtype=np.intp)
+        ql[qord] = ql_sorted
+        tmax = int(t_cnt.max())
+        tq = np.full((nt, tmax), -1, dtype=np.intp)  # tile, local -> query
+        tq[tid, ql] = np.arange(Q)
+        centre = np.zeros((nt, 2))
+        np.add.at(centre, tid, q)
+        centre /= t_cnt[:, None]
+        h = np.zeros(nt)
+        np.maximum.at(h, tid, np.hypot(q[:, 0] - centre[tid, 0], q[:, 1] - centre[tid, 1]))
+        qpad = np.full((nt, tmax, 2), far)
+        qpad[tid, ql] = q
+
+        # -- candidate samples of each tile, membership of each tile query
+        gi, si = self.samples.neighbour_pairs(centre, R + float(h.max()) * (1 + 1e-9) + 1e-9)
+        if len(gi) == 0:
+            return mean, var
+        xs = pts[si]
+        dn = qpad[:, :, 0][gi]
+        dn -= xs[:, 0, None]
+        dn *= dn
+        de = qpad[:, :, 1][gi]
+        de -= xs[:, 1, None]
+        de *= de
+        dn += de
+        mem = dn <= R * R  # (P, tmax): is the sample in the neighbourhood of tile query j
+        nmem = mem.sum(axis=1)
+        keep = nmem > 0
+        gi, si, mem, nmem = gi[keep], si[keep], mem[keep], nmem[keep]
+        if len(gi) == 0:
+            return mean, var
+        ann = nmem < t_cnt[gi]
+        o = np.argsort(gi * 2 + ann, kind="stable")  # per tile: core first, then annulus
+        gi, si, mem, ann = gi[o], si[o], mem[o], ann[o]
+        nc = np.bincount(gi[~ann], minlength=nt).astype(np.intp)
+        na = np.bincount(gi[ann], minlength=nt).astype(np.intp)
+        _, pos = _ragged_positions(gi, nt)
+        pos = np.where(ann, pos - nc[gi], pos)  # position within core / within annulus
+
+        # -- per-tile stage, batched over tiles of like sizes
+        tb = self._TILE_BUCKET
+        NCb = -(-nc // tb) * tb
+        NAb = -(-na // tb) * tb
+        has = np.nonzero(nc + na > 0)[0]
+        key = NCb[has] * 100_003 + NAb[has]
+        order = np.argsort(key, kind="stable")
+        has, key = has[order], key[order]
+        cuts = np.nonzero(np.diff(key))[0] + 1
+        t_batch = np.full(nt, -1, dtype=np.intp)
+        t_slot = np.zeros(nt, dtype=np.intp)
+        groups = np.split(has, cuts)
+        for b, g in enumerate(groups):
+            t_batch[g] = b
+            t_slot[g] = np.arange(len(g))
+        p_batch = t_batch[gi]
+        mean_c = mean.copy()
+        var_c = var.copy()
+        # flat stores of the Schur quantities, for the per-query stage
+        s_parts: list[np.ndarray] = []
+        c_parts: list[np.ndarray] = []
+        r_parts: list[np.ndarray] = []
+        s_off = np.zeros(nt, dtype=np.intp)
+        c_off = np.zeros(nt, dtype=np.intp)
+        r_off = np.zeros(nt, dtype=np.intp)
+        stride = np.zeros(nt, dtype=np.intp)
+        s_base = c_base = r_base = 0
+        for b, g in enumerate(groups):
+            G = len(g)
+            NC = int(NCb[g[0]])
+            NA = int(NAb[g[0]])
+            TT = tmax
+            sel = p_batch == b
+            pg = t_slot[gi[sel]]
+            pp = pos[sel]
+            pa = ann[sel]
+            ps = si[sel]
+            Xc = np.full((G, NC, 2), far)
+            Xa = np.full((G, NA, 2), far)
+            rc = np.zeros((G, NC))
+            ra = np.zeros((G, NA))
+            Xc[pg[~pa], pp[~pa]] = pts[ps[~pa]]
+            rc[pg[~pa], pp[~pa]] = resid[ps[~pa]]
+            Xa[pg[pa], pp[pa]] = pts[ps[pa]]
+            ra[pg[pa], pp[pa]] = resid[ps[pa]]
+            XT = qpad[g]
+            N = NC + NA + 1 + TT
+            # core block, and the rows [annulus, residual, queries] against the core
+            Acc = self._kexp(_sqdist_stack(Xc, Xc))
+            d = np.arange(NC)
+            Acc[:, d, d] += sn2
+            rows = np.concatenate([Xa, np.full((G, 1, 2), far), XT], axis=1)
+            Bt = self._kexp(_sqdist_stack(Xc, rows))  # (G, NC, NA+1+TT)
+            Bt[:, :, NA] = rc
+            Lc = np.linalg.cholesky(Acc)
+            Y = _trsm_lower(Lc, Bt)  # L^-1 Bt: the core-conditioning of every other row
+            W = Y[:, :, :NA].transpose(0, 2, 1)
+            z = Y[:, :, NA]
+            V = Y[:, :, NA + 1 :].transpose(0, 2, 1)
+            qs = tq[g]  # (G, TT)
+            ok = qs >= 0
+            mean_c[qs[ok]] += np.einsum("gti,gi->gt", V, z)[ok]
+            var_c[qs[ok]] = sf2 - np.einsum("gti,gti->gt", V, V)[ok]
+            if NA == 0:
+                continue
+            dn = Xa[:, :, None, 0] - Xa[:, None, :, 0]
+            de = Xa[:, :, None, 1] - Xa[:, None, :, 1]
+            Sh = self._kexp(dn * dn + de * de)
+            Sh -= W @ W.transpose(0, 2, 1)
+            da = np.arange(NA)
+            Sh[:, da, da] += sn2
+            dn = Xa[:, :, None, 0] - XT[:, None, :, 0]
+            de = Xa[:, :, None, 1] - XT[:, None, :, 1]
+            Ch = self._kexp(dn * dn + de * de)
+            Ch -= W @ V.transpose(0, 2, 1)  # (G, NA, TT)
+            Rh = ra - np.einsum("gai,gi->ga", W, z)
+            # Stored with one extra zero row/column: padding entries of the per-query stage
+            # point there and gather zeros.
+            NE = NA + 1
+            Se = np.zeros((G, NE, NE))
+            Se[:, :NA, :NA] = Sh
+            Ce = np.zeros((G, NE, TT))
+            Ce[:, :NA] = Ch
+            Re = np.zeros((G, NE))
+            Re[:, :NA] = Rh
+            s_off[g] = s_base + np.arange(G) * NE * NE
+            c_off[g] = c_base + np.arange(G) * NE * TT
+            r_off[g] = r_base + np.arange(G) * NE
+            stride[g] = NE
+            s_parts.append(Se.ravel())
+            c_parts.append(Ce.ravel())
+            r_parts.append(Re.ravel())
+            Sh, Ch, Rh = Se, Ce, Re
+            s_base += Sh.size
+            c_base += Ch.size
+            r_base += Rh.size
+        mean[:] = mean_c
+        var[:] = var_c
+        if not s_parts:
+            return mean, var
+
+        # -- per-query stage: add each query's own annulus samples
+        Sf = np.concatenate(s_parts)
+        Cf = np.concatenate(c_parts)
+        Rf = np.concatenate(r_parts)
+        # (query, annulus position) pairs; transposed, each query's run is contiguous and
+        # in ascending annulus position (pairs are sorted by tile, then position).
+        qloc, pa_idx = np.nonzero((mem & ann[:, None]).T)
+        owner = tq[gi[pa_idx], qloc]
+        apos = pos[pa_idx]
+        m_cnt = np.bincount(owner, minlength=Q)
+        first = np.empty(len(owner), dtype=bool)
+        first[:1] = True
+        np.not_equal(owner[1:], owner[:-1], out=first[1:])
+        run_start = np.flatnonzero(first)
+        mpos = np.arange(len(owner)) - run_start[np.cumsum(first) - 1]
+        for n, qs in self._buckets(m_cnt):
+            B = len(qs)
+            slot = np.full(Q, -1, dtype=np.intp)
+            slot[qs] = np.arange(B)
+            sel = slot[owner] >= 0
+            g = tid[qs]
+            # padding entries point at the tile's extra zero row/column
+            rho = np.repeat((stride[g] - 1)[:, None], n, axis=1)
+            valid = np.zeros((B, n), dtype=bool)
+            rho[slot[owner[sel]], mpos[sel]] = apos[sel]
+            valid[slot[owner[sel]], mpos[sel]] = True
+            rs = rho * stride[g][:, None] + s_off[g][:, None]
+            M = np.zeros((B, n + 2, n + 2))
+            M[:, :n, :n] = np.take(Sf, rs[:, :, None] + rho[:, None, :])
+            dd = np.arange(n)
+            M[:, dd, dd] += ~valid
+            rh = Rf[r_off[g][:, None] + rho]
+            ch = Cf[c_off[g][:, None] + rho * tmax + ql[qs][:, None]]
+            rr = np.einsum("bi,bi->b", rh, rh) / sn2
+            M[:, n, :n] = rh
+            M[:, n + 1, :n] = ch
+            M[:, n, n] = rr + 1.0
+            M[:, n + 1, n + 1] = np.maximum(var_c[qs], 0.0) * (1.0 + rr) + 1.0
+            L = np.linalg.cholesky(M)
+            zz = L[:, n, :n]
+            vq = L[:, n + 1, :n]
+            mean[qs] += np.einsum("bi,bi->b", vq, zz)
+            var[qs] -= np.einsum("bi,bi->b", vq, vq)
         return mean, var
 
+    def _data_pairs(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.samples.neighbour_pairs(q, self._radius)
+
+    def _fantasy_pairs(
+        self, q: np.ndarray, fantasy: np.ndarray, before: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(query, fantasy) index pairs with ``|q - f| <= local_radius`` (sorted by query,
+        then fantasy index); with ``before`` (Q,), only fantasy indices ``< before[i]``."""
+        R = self._radius
+        if len(fantasy) == 0 or len(q) == 0:
+            e = np.empty(0, dtype=np.intp)
+            return e, e.copy()
+        if len(q) * len(fantasy) <= 4_000_000:
+            ok = _sqdist(q, fantasy) <= R * R
+            if before is not None:
+                ok &= np.arange(len(fantasy))[None, :] < before[:, None]
+            qi, fj = np.nonzero(ok)
+            return qi.astype(np.intp), fj.astype(np.intp)
+        res = cKDTree(q).sparse_distance_matrix(cKDTree(fantasy), R, output_type="ndarray")
+        qi = res["i"].astype(np.intp)
+        fj = res["j"].astype(np.intp)
+        if before is not None:
+            keep = fj < before[qi]
+            qi, fj = qi[keep], fj[keep]
+        order = np.argsort(qi * len(fantasy) + fj)
+        return qi[order], fj[order]
+
+    # ---- public --------------------------------------------------------------------------
     def predict(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean (q,) and std (q,) of the latent depth f at points (q, 2), m.
 
@@ -477,5 +789,145 @@ class LocalGP:
         mean = prior and std = sigma_f. The std excludes the sounding noise.
         """
         q = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 2))
-        mean, var = self._posterior(q)
+        mean, var = self._tiled(q, self._tile)
         return mean, np.sqrt(np.maximum(var, 0.0))
+
+    def std_with_fantasy(self, points: np.ndarray, fantasy: np.ndarray) -> np.ndarray:
+        """Posterior std (q,) of f at points (q, 2) when ``fantasy`` (f, 2) points are added
+        as extra noisy observations (noise sigma_n). For each query only the samples and the
+        fantasy points within ``local_radius`` of it count."""
+        q = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 2))
+        fp = np.ascontiguousarray(np.asarray(fantasy, dtype=float).reshape(-1, 2))
+        qi, si = self._data_pairs(q)
+        fq, fj = self._fantasy_pairs(q, fp)
+        _, _, var = self._solve(q, qi, si, fq, fp[fj])
+        return np.sqrt(np.maximum(var, 0.0))
+
+    # ---- path scoring (the planner's hot path) -------------------------------------------
+    _CACHE_MAX = 50_000
+
+    def _cache_for_version(self) -> dict[bytes, list]:  # type: ignore[type-arg]
+        ss = self.samples
+        tag = (id(ss), ss.version)
+        if self._cache_tag != tag or len(self._cache) > self._CACHE_MAX:
+            self._cache = {}
+            self._cache_tag = tag
+        return self._cache
+
+    def _precision(self, q: np.ndarray, rows: list[np.ndarray]) -> list[tuple[np.ndarray, ...]]:
+        """For each point q[j] with neighbourhood rows[j] (n_j,): ``(X, P, alpha)`` with X the
+        samples (n, 2), ``P = (K + s_n^2 I)^-1`` (n, n) and ``alpha = P k(X, q)`` (n,)."""
+        pts = self.samples.points
+        ns = [len(r) for r in rows]
+        N = max(ns)
+        B = len(rows)
+        if N == 0:
+            e = np.empty(0)
+            return [(np.empty((0, 2)), np.empty((0, 0)), e) for _ in range(B)]
+        X = np.full((B, N, 2), self._far)
+        for j, r in enumerate(rows):
+            X[j, : ns[j]] = pts[r]
+        A = self._kexp(_sqdist_stack(X, X))
+        d = np.arange(N)
+        A[:, d, d] += self._sn2
+        P = np.linalg.inv(A)
+        k = self._kexp(_sqdist_stack(X, q[:, None, :])[:, :, 0])
+        alpha = np.einsum("bij,bj->bi", P, k)
+        return [(X[j, : ns[j]], P[j, : ns[j], : ns[j]], alpha[j, : ns[j]]) for j in range(B)]
+
+    def anticipated(
+        self, path: np.ndarray, prefix: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Posterior quantities along a path for the anticipated ambiguity (DESIGN §4.4).
+
+        path (m, 2), prefix (p, 2) m (points fantasized before the path). For path point i
+        let ``P_i`` = prefix + path[:i] (fantasy observations, noise sigma_n, only those within
+        ``local_radius`` of the point count). Returns ``(mean, std_before, std_after)``, each
+        (m,): the data-only posterior mean, the std given data + ``P_i``, and the std given
+        data + ``P_i`` + the point itself.
+
+        Per point (exact coordinates) and sample-set version, the data-only posterior and the
+        neighbourhood are memoized. A point seen for the first time is solved together with
+        its fantasy points by one bordered Cholesky. For a point seen before, the fantasy
+        points are added by a block update: with ``P = (K_SS + s_n^2 I)^-1`` (memoized on
+        its second use), ``C = K_FF + s_n^2 I - K_FS P K_SF``, ``c = k_F - K_FS P k_S`` and
+        ``var = var_data - c^T C^-1 c``.
+        """
+        q = np.ascontiguousarray(np.asarray(path, dtype=float).reshape(-1, 2))
+        m = len(q)
+        if prefix is None or len(prefix) == 0:
+            Z = q
+            p = 0
+        else:
+            pre = np.asarray(prefix, dtype=float).reshape(-1, 2)
+            Z = np.concatenate([pre, q])
+            p = len(pre)
+        sf2, sn2, R = self._sf2, self._sn2, self._radius
+        cache = self._cache_for_version()
+        keys = [q[i].tobytes() for i in range(m)]
+        ents = [cache.get(k) for k in keys]
+        if m > 1 or p:
+            ok = _sqdist(q, Z) <= R * R
+            ok &= np.arange(len(Z))[None, :] < (p + np.arange(m))[:, None]
+            nf = ok.sum(axis=1)
+        else:
+            ok = np.zeros((m, len(Z)), dtype=bool)
+            nf = np.zeros(m, dtype=np.intp)
+        mean = np.empty(m)
+        var = np.empty(m)
+        miss = [i for i in range(m) if ents[i] is None]
+        hits = [i for i in range(m) if ents[i] is not None]
+        if miss:
+            qm = q[miss]
+            qi, si = self._data_pairs(qm)
+            fq, fj = np.nonzero(ok[miss])
+            mu, vd, vf = self._solve(qm, qi, si, fq.astype(np.intp), Z[fj], bucket=8)
+            bounds = np.searchsorted(qi, np.arange(len(miss) + 1))
+            for j, i in enumerate(miss):
+                cache[keys[i]] = [float(mu[j]), float(vd[j]), si[bounds[j] : bounds[j + 1]], None]
+            mean[miss] = mu
+            var[miss] = vf
+        upd: list[int] = []
+        for i in hits:
+            e = ents[i]
+            mean[i] = e[0]  # type: ignore[index]
+            var[i] = e[1]  # type: ignore[index]
+            if nf[i]:
+                upd.append(i)
+        if upd:
+            need = [i for i in upd if ents[i][3] is None]  # type: ignore[index]
+            if need:
+                fac = self._precision(q[need], [ents[i][2] for i in need])  # type: ignore[index]
+                for i, f in zip(need, fac):
+                    ents[i][3] = f  # type: ignore[index]
+            B = len(upd)
+            N = max(len(ents[i][2]) for i in upd)  # type: ignore[index]
+            FM = int(nf[upd].max())
+            Xs = np.full((B, N, 2), self._far)
+            Pst = np.zeros((B, N, N))
+            ast = np.zeros((B, N))
+            F = np.full((B, FM, 2), self._far)
+            for j, i in enumerate(upd):
+                X, P, a = ents[i][3]  # type: ignore[index]
+                n = len(a)
+                Xs[j, :n] = X
+                Pst[j, :n, :n] = P
+                ast[j, :n] = a
+                F[j, : nf[i]] = Z[ok[i]]
+            # one kernel evaluation: rows [samples, fantasy] x columns [fantasy, point]
+            Fq = np.concatenate([F, q[upd][:, None, :]], axis=1)
+            K = self._kexp(_sqdist_stack(np.concatenate([Xs, F], axis=1), Fq))
+            Ksf = K[:, :N]  # (B, N, FM+1): samples x [fantasy, point]
+            # conditioned on the data: C = K_FF - K_FS P K_SF, c = k_F - K_FS P k_S
+            Ksf_t = Ksf[:, :, :FM].transpose(0, 2, 1)
+            T = np.matmul(Ksf_t, Pst)  # (B, FM, N)
+            C = K[:, N:, :FM] - np.matmul(T, Ksf[:, :, :FM])
+            dd = np.arange(FM)
+            C[:, dd, dd] += sn2
+            c = K[:, N:, FM] - np.matmul(Ksf_t, ast[:, :, None])[:, :, 0]
+            x = np.linalg.solve(C, c[:, :, None])
+            var[upd] -= np.matmul(c[:, None, :], x)[:, 0, 0]
+        var = np.maximum(var, 0.0)
+        # One more noisy observation at the point itself: 1/var' = 1/var + 1/s_n^2.
+        var_after = var * sn2 / (var + sn2)
+        return mean, np.sqrt(var), np.sqrt(var_after)

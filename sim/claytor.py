@@ -6,10 +6,10 @@ fits it (the terrain of `generate_claytor(seed=690)`).
 writes the terrain file (DESIGN §3.5) and prints a short description.
 
 Geometry of the default mission (metres, NED, (north, east)):
-- AREA: an 800 m (across the channel) × 500 m (along it) rectangle over the straight reach
+- AREA: a 780 m (across the channel) × 500 m (along it) rectangle over the straight reach
   of the valley near the origin, rotated with the valley (axis heading 20°). The deep channel
-  runs through its middle and the true 15 m isobath crosses it on both banks; every point of
-  its boundary has at least ~3 m of water.
+  runs through its middle and the true 15 m isobath crosses it on both banks (≈ 550-700 m
+  of it on each side); every point of its boundary has at least ~3.5 m of water.
 - PRIOR_LINE: the prior's deepest line (DESIGN §4.3, depth_max 25, width 300): it follows
   the channel only roughly — offset 40 m to the east bank and rotated 10° — so the prior's
   15 m isobath (≈190 m either side of it) is near the true one but visibly off.
@@ -34,7 +34,7 @@ PRIOR_DEPTH_MAX = 25.0
 PRIOR_WIDTH = 300.0
 VALLEY_AXIS_DEG = 20.0
 
-AREA: list[list[float]] = [[-42.0, -441.0], [428.0, -270.0], [154.0, 482.0], [-315.0, 311.0]]
+AREA: list[list[float]] = [[-42.0, -441.0], [428.0, -270.0], [161.0, 463.0], [-309.0, 292.0]]
 PRIOR_LINE: list[list[float]] = [[-910.0, -492.0], [995.0, 608.0]]
 START: list[float] = [-6.0, -364.0, 110.0]
 

@@ -97,6 +97,16 @@ class Terrain:
             np.savez_compressed(f, depth=self.depth, north=self.north, east=self.east)
 
     # ------------------------------------------------------------------ queries
+    def _max_depth(self) -> float:
+        """Deepest node (m), cached per depth array; -inf for an all-dry grid."""
+        key = (id(self.depth), self.depth.shape)
+        cache = self.__dict__.get("_maxd_cache")
+        if cache is None or cache[0] != key:
+            fin = self.depth[np.isfinite(self.depth)]
+            cache = (key, float(fin.max()) if fin.size else -np.inf)
+            self.__dict__["_maxd_cache"] = cache
+        return cache[1]
+
     @property
     def spacing(self) -> tuple[float, float]:
         """Median node spacing (north, east) in metres."""
@@ -114,23 +124,44 @@ class Terrain:
         nn, ne = self.north.shape[0], self.east.shape[0]
         inside = ((n >= self.north[0]) & (n <= self.north[-1])
                   & (e >= self.east[0]) & (e <= self.east[-1]))
-        i = np.clip(np.searchsorted(self.north, n, side="right") - 1, 0, nn - 2)
-        j = np.clip(np.searchsorted(self.east, e, side="right") - 1, 0, ne - 2)
+        i = np.searchsorted(self.north, n, side="right") - 1
+        j = np.searchsorted(self.east, e, side="right") - 1
+        i = np.minimum(np.maximum(i, 0), nn - 2)
+        j = np.minimum(np.maximum(j, 0), ne - 2)
         return i, j, inside
 
     def _bilinear(self, i: NDArray[np.intp], j: NDArray[np.intp], n: FloatArray,
                   e: FloatArray) -> FloatArray:
-        """The bilinear polynomial of cell (i, j) evaluated at (n, e) (any shape)."""
+        """The bilinear polynomial of cell (i, j) evaluated at (n, e) (broadcast shapes)."""
         n0 = self.north[i]
         e0 = self.east[j]
         tn = (n - n0) / (self.north[i + 1] - n0)
         te = (e - e0) / (self.east[j + 1] - e0)
-        d = self.depth
-        d00 = d[i, j]
-        d10 = d[i + 1, j]
-        d01 = d[i, j + 1]
-        d11 = d[i + 1, j + 1]
+        ne = self.east.shape[0]
+        flat = self.depth.ravel()
+        k = i * ne + j
+        d00 = flat[k]
+        d10 = flat[k + ne]
+        d01 = flat[k + 1]
+        d11 = flat[k + ne + 1]
         return (d00 + tn * (d10 - d00)) + te * ((d01 - d00) + tn * (d11 - d10 - d01 + d00))
+
+    def _bilinear_weights(self, i: NDArray[np.intp], j: NDArray[np.intp], n: FloatArray,
+                          e: FloatArray) -> FloatArray:
+        """Bilinear value from the corner weights, ignoring NaN corners of zero weight (so a
+        point on the edge of a dry cell takes its value from the wet side)."""
+        n0 = self.north[i]
+        e0 = self.east[j]
+        tn = (n - n0) / (self.north[i + 1] - n0)
+        te = (e - e0) / (self.east[j + 1] - e0)
+        ne = self.east.shape[0]
+        flat = self.depth.ravel()
+        k = i * ne + j
+        out = np.zeros(np.shape(tn))
+        for w, kk in (((1 - tn) * (1 - te), k), (tn * (1 - te), k + ne),
+                      ((1 - tn) * te, k + 1), (tn * te, k + ne + 1)):
+            out += np.where(w != 0, w * flat[kk], 0.0)
+        return out
 
     def depth_at(self, points: ArrayLike) -> FloatArray:
         """Bilinear depth at points (n, 2) north/east (metres) -> (n,) metres, positive down.
@@ -142,7 +173,7 @@ class Terrain:
             raise ValueError(f"points must have shape (n, 2), got {p.shape}")
         n, e = p[:, 0], p[:, 1]
         i, j, inside = self._cells(n, e)
-        z = self._bilinear(i, j, n, e)
+        z = self._bilinear_weights(i, j, n, e)
         z = np.where(inside & (z > 0), z, np.nan)
         return z
 
@@ -175,22 +206,24 @@ class Terrain:
         if k == 0:
             return ranges, valid
         norm = np.linalg.norm(u, axis=1)
-        ok = np.isfinite(norm) & (norm > 0) & np.all(np.isfinite(o), axis=1)
+        ok = np.isfinite(norm) & (norm > 0) & np.isfinite(o).all(axis=1)
         u = u / np.where(norm > 0, norm, 1.0)[:, None]
         on, oe, oz = o[:, 0], o[:, 1], o[:, 2]
         un, ue, uz = u[:, 0], u[:, 1], u[:, 2]
 
         # origin must be over wet, finite bed and above it
         i0, j0, inside0 = self._cells(on, oe)
-        z0 = self._bilinear(i0, j0, on, oe)
+        z0 = self._bilinear_weights(i0, j0, on, oe)
         ok &= inside0 & np.isfinite(z0) & (oz < z0) & (float(max_range) > 0)
 
-        # parameter range: up to max_range, and not past the water surface going up
+        # parameter range: up to max_range, not past the water surface going up, and not
+        # below the deepest node going down (the bed cannot be hit there)
         smax = np.full(k, float(max_range))
-        up = uz < 0
         with np.errstate(divide="ignore", invalid="ignore"):
-            s_surf = np.where(up, -oz / np.where(up, uz, 1.0), np.inf)
-        smax = np.clip(np.minimum(smax, s_surf), 0.0, None)
+            s_surf = np.where(uz < 0, -oz / uz, np.inf)
+            s_deep = np.where(uz > 0, (self._max_depth() - oz) / uz, np.inf)
+        smax = np.minimum(smax, np.minimum(s_surf, s_deep * (1.0 + 1e-9) + 1e-9))
+        smax = np.maximum(smax, 0.0)
         ok &= smax > 0
         if not np.any(ok):
             return ranges, valid
@@ -206,21 +239,18 @@ class Terrain:
         s.sort(axis=1)
         a = s[:, :-1]
         b = s[:, 1:]
-        mid = 0.5 * (a + b)
         nonzero = b > a
 
-        # cell of each piece from its midpoint; the cell's polynomial at a, mid, b
-        pn_m = on[:, None] + mid * un[:, None]
-        pe_m = oe[:, None] + mid * ue[:, None]
-        ci, cj, inside = self._cells(pn_m, pe_m)
-
-        def g(sv: FloatArray) -> FloatArray:
-            pn = on[:, None] + sv * un[:, None]
-            pe = oe[:, None] + sv * ue[:, None]
-            return oz[:, None] + sv * uz[:, None] - self._bilinear(ci, cj, pn, pe)
-
-        ga, gm, gb = g(a), g(mid), g(b)
-        finite = inside & np.isfinite(ga) & np.isfinite(gm) & np.isfinite(gb)
+        # each piece lies in one cell (found from its midpoint); that cell's polynomial at the
+        # piece's start, middle and end
+        sv = np.stack([a, 0.5 * (a + b), b], axis=2)  # (m, P, 3)
+        pn = on[:, None, None] + sv * un[:, None, None]
+        pe = oe[:, None, None] + sv * ue[:, None, None]
+        ci, cj, inside = self._cells(pn[:, :, 1], pe[:, :, 1])
+        gv = oz[:, None, None] + sv * uz[:, None, None] - self._bilinear(
+            ci[:, :, None], cj[:, :, None], pn, pe)
+        ga, gm, gb = gv[:, :, 0], gv[:, :, 1], gv[:, :, 2]
+        finite = inside & np.isfinite(gv).all(axis=2)
         blocked = nonzero & ~finite
         # q(t) = alpha t^2 + beta t + gamma on t in [0, 1]
         alpha = 2.0 * (ga + gb) - 4.0 * gm
@@ -255,16 +285,16 @@ class Terrain:
         hi = np.maximum(o, end)
         ia = np.searchsorted(axis, lo, side="right")
         ib = np.searchsorted(axis, hi, side="left")
-        cnt = np.where(u != 0, np.clip(ib - ia, 0, None), 0)
+        cnt = np.where(u != 0, np.maximum(ib - ia, 0), 0)
         c = int(cnt.max()) if cnt.size else 0
         if c == 0:
             return np.empty((o.shape[0], 0))
         j = np.arange(c)[None, :]
-        idx = np.clip(ia[:, None] + j, 0, axis.shape[0] - 1)
+        idx = np.minimum(ia[:, None] + j, axis.shape[0] - 1)
         with np.errstate(divide="ignore", invalid="ignore"):
             sv = (axis[idx] - o[:, None]) / u[:, None]
         sv = np.where(j < cnt[:, None], sv, smax[:, None])
-        return np.clip(sv, 0.0, smax[:, None])
+        return np.minimum(np.maximum(sv, 0.0), smax[:, None])
 
 
 def _first_root(alpha: FloatArray, beta: FloatArray, gamma: FloatArray) -> FloatArray:
@@ -282,7 +312,8 @@ def _first_root(alpha: FloatArray, beta: FloatArray, gamma: FloatArray) -> Float
     t = np.minimum(c1, c2)
     # a piece flagged as a hit always has a root; guard round-off at the ends
     t = np.where(np.isfinite(t), t, np.where(np.abs(r1 - 0.5) < np.abs(r2 - 0.5), r1, r2))
-    t = np.clip(np.nan_to_num(t, nan=1.0), 0.0, 1.0)
+    t = np.where(np.isnan(t), 1.0, t)
+    t = np.minimum(np.maximum(t, 0.0), 1.0)
     return np.where(gamma >= 0, 0.0, t)
 
 
@@ -304,28 +335,49 @@ def _smooth_max(a: FloatArray, b: FloatArray, k: float = 1.0) -> FloatArray:
     return m + k * np.log1p(np.exp(-np.abs(a - b) / k))
 
 
-def _polyline_signed_distance(px: FloatArray, py: FloatArray, line: FloatArray
-                              ) -> tuple[FloatArray, NDArray[np.intp]]:
+def _polyline_signed_distance(px: FloatArray, py: FloatArray, line: FloatArray,
+                              step: int = 5) -> tuple[FloatArray, NDArray[np.intp]]:
     """Signed distance (positive to the right of the direction of travel) from points to a
-    densely sampled polyline (m, 2), and the index of the nearest vertex."""
+    densely sampled polyline (m, 2), and the index of the nearest line sample.
+
+    The nearest vertex of a coarser copy (every `step`-th sample) is found with a k-d tree,
+    then the distance is measured exactly to its two adjacent segments.
+    """
     from scipy.spatial import cKDTree
 
-    tree = cKDTree(line)
-    d, idx = tree.query(np.stack([px, py], axis=1))
-    tang = np.gradient(line, axis=0)
-    tang /= np.linalg.norm(tang, axis=1)[:, None]
-    # right of heading (cos h, sin h) in (n, e) is (-sin h, cos h)
-    right = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
-    rel_n = px - line[idx, 0]
-    rel_e = py - line[idx, 1]
-    side = np.sign(rel_n * right[idx, 0] + rel_e * right[idx, 1])
-    side[side == 0] = 1.0
-    return d * side, idx
+    m = line.shape[0]
+    keep = np.unique(np.append(np.arange(0, m, step), m - 1))
+    coarse = line[keep]
+    mc = coarse.shape[0]
+    _, iv = cKDTree(coarse).query(np.stack([px, py], axis=1), workers=-1)
+    best_d = np.full(px.shape, np.inf)
+    best_s = np.zeros(px.shape)
+    best_f = np.zeros(px.shape)
+    for k0 in (iv - 1, iv):
+        k0 = np.clip(k0, 0, mc - 2)
+        a = coarse[k0]
+        ab = coarse[k0 + 1] - a
+        rel_n = px - a[:, 0]
+        rel_e = py - a[:, 1]
+        L2 = ab[:, 0] ** 2 + ab[:, 1] ** 2
+        t = np.clip((rel_n * ab[:, 0] + rel_e * ab[:, 1]) / np.where(L2 > 0, L2, 1.0), 0, 1)
+        dn = rel_n - t * ab[:, 0]
+        de = rel_e - t * ab[:, 1]
+        d = np.hypot(dn, de)
+        # right of heading (cos h, sin h) in (n, e) is (-sin h, cos h)
+        side = np.sign(-dn * ab[:, 1] + de * ab[:, 0])
+        better = d < best_d
+        best_d = np.where(better, d, best_d)
+        best_s = np.where(better, side, best_s)
+        best_f = np.where(better, keep[k0] + t * (keep[k0 + 1] - keep[k0]), best_f)
+    best_s[best_s == 0] = 1.0
+    idx = np.clip(np.rint(best_f).astype(np.intp), 0, m - 1)
+    return best_d * best_s, idx
 
 
 def generate_claytor(seed: int = 690, spacing: float = 4.0,
                      north_range: tuple[float, float] = (-1000.0, 1000.0),
-                     east_range: tuple[float, float] = (-800.0, 800.0),
+                     east_range: tuple[float, float] = (-1000.0, 1000.0),
                      axis_heading_deg: float = 20.0, dam_depth: float = 26.5,
                      head_depth: float = 21.5, n_coves: int | None = None) -> Terrain:
     """A dammed river valley like Claytor Lake, reproducible from `seed`.
@@ -382,7 +434,7 @@ def generate_claytor(seed: int = 690, spacing: float = 4.0,
     curv = -taper * np.sum((amp[:2] * (2 * np.pi / lam[:2]) ** 2)[:, None]
                            * np.sin(2 * np.pi * u[None, :] / lam[:2, None] + phi[:2, None]),
                            axis=0)
-    bend = np.clip(curv * 60.0, -0.2, 0.2)
+    bend = np.clip(curv * 50.0, -0.15, 0.15)
     wr = wr * (1.0 + bend)
     wl = wl * (1.0 - bend)
     # dams are built where the valley narrows
@@ -392,8 +444,13 @@ def generate_claytor(seed: int = 690, spacing: float = 4.0,
 
     rise = PchipInterpolator(_RISE_D, _RISE_Z, extrapolate=True)
     sd, idx = _polyline_signed_distance(px, py, centre)
-    w = np.where(sd >= 0, wr[idx], wl[idx])
-    depth = dc[idx] - rise(np.abs(sd) / w)
+    # the nearest centreline vertex jumps across the medial axis inside bends: smooth the
+    # along-valley properties spatially so the bed stays continuous there
+    sig = 80.0 / spacing
+    w = gaussian_filter(np.where(sd >= 0, wr[idx], wl[idx]).reshape(shape), sig,
+                        mode="nearest").ravel()
+    dcg = gaussian_filter(dc[idx].reshape(shape), sig, mode="nearest").ravel()
+    depth = dcg - rise(np.abs(sd) / w)
 
     # side coves: drowned tributary valleys, away from the straight reach at the origin
     if n_coves is None:
@@ -409,19 +466,16 @@ def generate_claytor(seed: int = 690, spacing: float = 4.0,
             break
         used.append(ut)
         kt = int(np.argmin(np.abs(u - ut)))
-        tang = centre[min(kt + 1, len(u) - 1)] - centre[max(kt - 1, 0)]
-        tang /= np.linalg.norm(tang)
-        right = np.array([-tang[1], tang[0]])
-        # 60-90 degrees off the valley axis, up- or downstream
-        ang = math.radians(rng.uniform(60.0, 90.0))
-        dirv = (math.cos(ang) * float(rng.choice([-1.0, 1.0])) * tang
-                + math.sin(ang) * side * right)
+        # 65-90 degrees off the valley axis, up- or downstream (upstream near the dam)
+        ang = math.radians(rng.uniform(65.0, 90.0))
+        lean = 1.0 if ut < u_dam + 500.0 else float(rng.choice([-1.0, 1.0]))
+        dirv = math.cos(ang) * lean * ax + math.sin(ang) * side * cr
         dirv /= np.linalg.norm(dirv)
         perp = np.array([-dirv[1], dirv[0]])
         # reaches 250-450 m past the main shore (about 480 m from the centreline)
         length = 480.0 / math.sin(ang) + float(rng.uniform(250.0, 450.0))
         sv = np.arange(0.0, length + 400.0, ds)
-        wig = (rng.uniform(25.0, 60.0) * np.sin(2 * np.pi * sv / rng.uniform(250, 420)
+        wig = (rng.uniform(15.0, 40.0) * np.sin(2 * np.pi * sv / rng.uniform(300, 500)
                                                  + rng.uniform(0, 6.3))
                * np.clip(sv / 150.0, 0, 1))
         line = centre[kt][None, :] + sv[:, None] * dirv[None, :] + wig[:, None] * perp[None, :]

@@ -44,7 +44,10 @@ class NavigationNode:
         if n is None:
             return
         self.vehicle_time = n.t
-        self.core.on_nav(n.t, n.north, n.east, n.depth, n.heading, n.pitch, n.roll, n.speed)
+        released = self.core.on_nav(n.t, n.north, n.east, n.depth, n.heading, n.pitch, n.roll,
+                                    n.speed)
+        for t, ping, out in released:   # pings that waited for this nav
+            self._publish_out(t, ping, out)
         if n.t - self._last_out_t > TIME_ONLY_AFTER_S:
             self._publish(n.t, -1, np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.uint8))
 
@@ -52,12 +55,19 @@ class NavigationNode:
         d = self.rt.decode(msg.Dvl, payload, key)
         if d is None:
             return
-        out = self.core.on_dvl(d.t, d.ranges, d.valid.astype(bool))
-        if out is None:
+        pending = self.core.counters["pending"]
+        out = self.core.on_dvl(d.t, d.ranges, d.valid.astype(bool), tag=d.ping,
+                               janus_deg=d.janus_deg, azimuths_deg=d.azimuths_deg)
+        if out is None and self.core.counters["pending"] > pending:
+            return   # waits for a newer nav; on_nav releases it
+        self._publish_out(d.t, d.ping, out)
+
+    def _publish_out(self, t: float, ping: int, out: tuple | None) -> None:
+        if out is None:   # no pose for this ping (counted): an empty batch keeps the time
             pts, dep, beams = np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.uint8)
         else:
             pts, dep, beams = out
-        self._publish(d.t, d.ping, pts, dep, beams)
+        self._publish(t, ping, pts, dep, beams)
 
     def _publish(self, t: float, ping: int, pts: np.ndarray, dep: np.ndarray,
                  beams: np.ndarray) -> None:

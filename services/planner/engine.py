@@ -24,7 +24,7 @@ import numpy as np
 from common.area import Area
 from common.gp import GPParams, LocalGP, PriorLine, SampleSet
 from common.objective import ambiguity, path_reward
-from services.planner.core import make_planner
+from services.planner.core import Budget, State, make_planner
 
 
 def hne(s: Any) -> tuple[float, float, float]:
@@ -77,9 +77,10 @@ class RecedingHorizon:
         self.seed = int(pl["seed"])
         self.budget = int(pl["budget"])
         self.planner = make_planner(
-            self.kind, horizon=int(pl["horizon"]), step_len=float(pl["step"]),
-            actions=[math.radians(a) for a in pl["actions_deg"]],
+            self.kind, horizon=int(pl["horizon"]), step=float(pl["step"]),
+            actions_deg=list(pl["actions_deg"]), budget=int(pl["budget"]),
             exploration=float(pl["exploration"]))
+        self.deadline_s = float(pl["deadline_s"])
         n, e, hdeg = cfg["vehicle"]["start"]
         self.states: list[tuple[float, float, float]] = [(math.radians(hdeg), n, e)]
         self.prev: Any = None
@@ -93,16 +94,21 @@ class RecedingHorizon:
     def next_epoch(self) -> int:
         return len(self.epochs)
 
-    def plan(self, k: int, samples: SampleSet, now: Callable[[], float]) -> EpochOut:
-        """Plan epoch k on `samples` (the data at the root's time)."""
+    def plan(self, k: int, samples: SampleSet, now: Callable[[], float],
+             wall_deadline: bool = False) -> EpochOut:
+        """Plan epoch k on `samples` (the data at the root's time). The budget is
+        [planner] budget iterations; with `wall_deadline` also at most deadline_s of
+        `now()` (never in lockstep: that would make the result depend on compute speed)."""
         assert k == self.next_epoch, f"epoch {k} planned out of order"
         root = self.states[k]
         gp = LocalGP(self.params, self.prior, samples)
         objective = GPObjective(gp, self.level, self.beta)
         rng = np.random.default_rng([self.seed, k])
         t0 = now()
-        res = self.planner.plan(root, k, self.steps, objective, self.area, self.prev, rng,
-                                self.budget)
+        budget = Budget(iterations=self.budget, seconds=self.deadline_s, now=now) \
+            if wall_deadline else Budget(iterations=self.budget)
+        res = self.planner.plan(State(*root), k, self.steps, objective, self.area, self.prev,
+                                rng, budget)
         plan_time = now() - t0
         self.prev = res
         nxt = hne(res.path[0])

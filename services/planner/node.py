@@ -157,7 +157,7 @@ class PlannerNode:
         data = self.samples
         if self.lockstep and k > 0:
             data = prefix_set(self.samples, self.arrivals[k - 1], self.samples_retain)
-        out = self.rh.plan(k, data, time.perf_counter)
+        out = self.rh.plan(k, data, time.perf_counter, wall_deadline=not self.lockstep)
         t = self.arrivals.get(k - 1, 0.0) if k > 0 else 0.0
         if not self.lockstep:
             t = max(t, self.watermark_t if math.isfinite(self.watermark_t) else 0.0)

@@ -94,9 +94,9 @@ def test_segments_inside_vectorised_agrees_on_lattice_edges() -> None:
         a = pts[rng.integers(0, len(pts), 2000)]
         b = pts[rng.integers(0, len(pts), 2000)]
         vec = area.segments_inside(a, b)
-        scal = np.array([area.segment_inside(p, q) for p, q in zip(a, b)])
+        scal = np.array([area.segment_inside(p, q) for p, q in zip(a, b, strict=True)])
         assert np.array_equal(vec, scal)
-        for p, q, v in zip(a[:300], b[:300], vec[:300]):
+        for p, q, v in zip(a[:300], b[:300], vec[:300], strict=True):
             assert v == _brute_segment_inside(area, p, q)
 
 

@@ -13,23 +13,29 @@ heading h + q·90°; lane j is the line of constant j.
 
 The rule, in order of preference (a candidate is taken only if its segment is feasible):
 
-- on a lane (heading ±u): straight on; else turn towards the sweep side w (lane change);
-  else the sweep has met the far boundary: turn towards −w and sweep back (w ← −w);
+- on a lane (heading ±u): straight on; at the lane's end, the lane change towards the
+  sweep side w. The lane change is made at the last spot of the lane where it is
+  feasible: if no spot further along the lane allows it (an oblique wall, a corner), it
+  is made now. If it is feasible nowhere up to the lane's end, the sweep has met the far
+  boundary: turn towards −w there and sweep back (w ← −w);
 - just after a lane change (heading ±v): turn again the same way (reversed lane, the
-  classic U-turn); else keep going sideways (the lane there is blocked: skip it); else turn
-  the other way (carry on in the old lane direction, one lane over) and sweep back.
+  classic U-turn); else keep going sideways (the lane there is blocked: skip it); else
+  turn the other way (carry on in the old lane direction, one lane over; w ← −w).
 
 Sweeping back retraces earlier lanes (still feasible, it just earns little): the pair is a
-lower bound on the value-to-go, not a good path.
+lower bound on the value-to-go, not a good path. When the first lane change towards its
+side is impossible (s is near that side's boundary) a path sweeps the other way at once,
+and the two paths of the pair may coincide.
 
 Dead ends: every rule state offers all three moves (0, ±90°), only in a different order,
 so the rule is run as a depth-first search in that order with backtracking. It follows
 the rule exactly until the rule would walk into a pocket with no way out within the
-remaining steps; then it takes the latest alternative that has one. A memo of lattice
-states known to have no continuation of r steps keeps this polynomial. If no 0/±90°
-continuation of the requested length exists at all (e.g. s points into a corner), or a
-safety cap on the search is hit, the path stops early: it is the longest prefix found,
-so `len(path) < n_steps` means "no feasible lawnmower of that length from s".
+remaining steps (e.g. a corridor narrower than one step); then it takes the latest
+alternative that has one. A memo of lattice states known to have no continuation of r
+steps keeps this polynomial. If no 0/±90° continuation of the requested length exists at
+all (e.g. s points into a corner), or a safety cap on the search is hit, the path stops
+early: it is the longest prefix found, so `len(path) < n_steps` means "no feasible
+lawnmower of that length from s". A start state outside the area gives empty paths.
 """
 
 from __future__ import annotations
@@ -45,6 +51,7 @@ CROSS = 1
 STARBOARD = 1
 PORT = -1
 _INF = 1 << 60
+_MISS = object()
 
 # controller state: (i, j, q, mode, w, t)
 #   i, j  lattice indices (along u, along v); q heading index, heading = h + q·90°
@@ -71,24 +78,81 @@ def turn_actions(actions: Sequence[float]) -> tuple[float, float, float]:
     return found[0], found[1], found[-1]
 
 
-def _candidates(c: _Ctrl) -> list[tuple[int, _Ctrl]]:
-    """Moves (turn sign in {0, +1, −1}, next controller state) in the rule's preference order."""
-    i, j, q, mode, w, t = c
-
-    def mv(sign: int, mode2: int, w2: int, t2: int) -> tuple[int, _Ctrl]:
-        q2 = (q + sign) % 4
-        return sign, (i + _DI[q2], j + _DJ[q2], q2, mode2, w2, t2)
-
+def _rule(q: int, mode: int, w: int, t: int) -> list[tuple[int, int, int, int, int]]:
+    """Moves (turn sign in {0, +1, −1}, q2, mode2, w2, t2) in the rule's base order."""
     if mode == LANE:
         side_q = 1 if w > 0 else 3
         s = 1 if (q + 1) % 4 == side_q else -1      # the turn that points to side w
-        return [mv(0, LANE, w, 0), mv(s, CROSS, w, s), mv(-s, CROSS, -w, -s)]
-    return [mv(t, LANE, w, 0), mv(0, CROSS, w, t), mv(-t, LANE, -w, 0)]
+        moves = [(0, LANE, w, 0), (s, CROSS, w, s), (-s, CROSS, -w, -s)]
+    else:
+        moves = [(t, LANE, w, 0), (0, CROSS, w, t), (-t, LANE, -w, 0)]
+    return [(sign, (q + sign) % 4, m2, w2, t2) for sign, m2, w2, t2 in moves]
+
+
+_RULES = {(q, m, w, t): _rule(q, m, w, t) for q in range(4) for m in (LANE, CROSS)
+          for w in (1, -1) for t in ((0,) if m == LANE else (1, -1))}
+
+
+class _Moves:
+    """Feasible 0/±90° moves with a cache shared by the two sides of a pair."""
+
+    def __init__(self, area: Area, actions: Sequence[float], step_len: float) -> None:
+        a0, ap, am = turn_actions(actions)
+        self.act = {0: a0, 1: ap, -1: am}
+        self.step_len = step_len
+        self.seg = area._segment_from_inside        # every step starts inside
+        self.cache: dict[tuple[State, int], State | None] = {}
+        self.ahead: dict[tuple[State, int], bool] = {}
+
+    def __call__(self, st: State, sign: int) -> State | None:
+        """The next state after turn `sign` from st, or None if the move is infeasible."""
+        key = (st, sign)
+        got = self.cache.get(key, _MISS)
+        if got is not _MISS:
+            return got  # type: ignore[return-value]
+        nxt = step(st, self.act[sign], self.step_len)
+        got = nxt if self.seg(st[1], st[2], nxt[1], nxt[2]) else None
+        self.cache[key] = got
+        return got
+
+    def turn_ahead(self, st: State, sign: int) -> bool:
+        """Is turn `sign` feasible at st or at some state further along its lane (straight
+        moves from st, up to the lane's end)? Checks turns from the lane's end backwards."""
+        if (st, sign) in self.ahead:
+            return self.ahead[(st, sign)]
+        lane = [st]
+        nxt = self(st, 0)
+        while nxt is not None and (nxt, sign) not in self.ahead:
+            lane.append(nxt)
+            nxt = self(nxt, 0)
+        res = False if nxt is None else self.ahead[(nxt, sign)]
+        for p in reversed(lane):
+            if not res:
+                res = self(p, sign) is not None
+            self.ahead[(p, sign)] = res
+        return res
+
+
+def _ordered(c: _Ctrl, st: State, move: _Moves) -> list[tuple[int, _Ctrl]]:
+    """Moves from (c, st) in the rule's preference order: (turn sign, next ctrl).
+
+    On a lane, the lane change towards w is taken at the last spot of the lane where it is
+    feasible: when no spot further along the lane allows it (an oblique wall, a corner),
+    it is preferred here, before going straight. Only if it is feasible nowhere up to the
+    lane's end does the sweep turn back there.
+    """
+    i, j = c[0], c[1]
+    out = [(sign, (i + _DI[q2], j + _DJ[q2], q2, m2, w2, t2))
+           for sign, q2, m2, w2, t2 in _RULES[c[2:]]]
+    if c[3] == LANE:
+        nxt0 = move(st, 0)
+        if nxt0 is not None and not move.turn_ahead(nxt0, out[1][0]):
+            out[0], out[1] = out[1], out[0]          # change lane now: later is too late
+    return out
 
 
 def lawnmower(state: State, n_steps: int, area: Area, actions: Sequence[float],
-              step_len: float, side: int, *,
-              _feasible: dict[tuple[float, float, float, float], bool] | None = None,
+              step_len: float, side: int, *, _moves: _Moves | None = None,
               _fail: dict[tuple[int, int, int], int] | None = None,
               max_expansions: int | None = None) -> list[State]:
     """One lawnmower from `state` (excluded) for `n_steps` steps, stepping towards `side`.
@@ -98,48 +162,59 @@ def lawnmower(state: State, n_steps: int, area: Area, actions: Sequence[float],
     """
     if side not in (STARBOARD, PORT):
         raise ValueError(f"side: expected +1 or -1, got {side!r}")
-    if n_steps <= 0:
+    move = _moves if _moves is not None else _Moves(area, actions, step_len)
+    state = State(float(state[0]), float(state[1]), float(state[2]))
+    if n_steps <= 0 or not area.contains(state.point):
         return []
-    a0, ap, am = turn_actions(actions)
-    act = {0: a0, 1: ap, -1: am}
-    feas = {} if _feasible is None else _feasible
     fail = {} if _fail is None else _fail
     cap = max_expansions if max_expansions is not None else 50 * n_steps + 1000
-    seg_inside = area.segment_inside
 
     root: _Ctrl = (0, 0, 0, LANE, side, 0)
+    # fast path: follow the rule; the search below only runs if the rule hits a dead end
+    # (with an empty memo it retraces this same path up to the dead end)
     path: list[State] = []
-    # frame: [ctrl, state, candidates, next candidate index]
-    stack: list[list] = [[root, state, _candidates(root), 0]]
+    c, st = root, state
+    while len(path) < n_steps:
+        nxt = None
+        for sign, nctrl in _ordered(c, st, move):
+            nxt = move(st, sign)
+            if nxt is not None:
+                c = nctrl
+                break
+        if nxt is None:
+            break
+        path.append(nxt)
+        st = nxt
+    if len(path) == n_steps:
+        return path
+    path = []
+    # frame: [ctrl, moves in preference order, next index, state]
+    stack: list[list] = [[root, _ordered(root, state, move), 0, state]]
     best: list[State] = []
     expansions = 0
     while stack:
         if len(path) >= n_steps:
             return path
         frame = stack[-1]
-        ctrl, st, cands = frame[0], frame[1], frame[2]
+        cands = frame[1]
         remaining = n_steps - len(path)
         advanced = False
-        while frame[3] < len(cands):
-            sign, nctrl = cands[frame[3]]
-            frame[3] += 1
-            key = (nctrl[0], nctrl[1], nctrl[2])
-            if fail.get(key, _INF) <= remaining - 1:
+        st = frame[3]
+        while frame[2] < len(cands):
+            sign, nctrl = cands[frame[2]]
+            frame[2] += 1
+            if fail.get((nctrl[0], nctrl[1], nctrl[2]), _INF) <= remaining - 1:
                 continue
-            nxt = step(st, act[sign], step_len)
-            fkey = (st[1], st[2], nxt[1], nxt[2])
-            ok = feas.get(fkey)
-            if ok is None:
-                ok = seg_inside((st[1], st[2]), (nxt[1], nxt[2]))
-                feas[fkey] = ok
-            if not ok:
+            nxt = move(st, sign)
+            if nxt is None:
                 continue
             path.append(nxt)
-            stack.append([nctrl, nxt, _candidates(nctrl), 0])
+            stack.append([nctrl, _ordered(nctrl, nxt, move), 0, nxt])
             expansions += 1
             advanced = True
             break
         if not advanced:
+            ctrl = frame[0]
             key = (ctrl[0], ctrl[1], ctrl[2])
             if remaining < fail.get(key, _INF):
                 fail[key] = remaining
@@ -162,7 +237,7 @@ def lawnmower_pair(state: State, n_steps: int, area: Area, actions: Sequence[flo
     Each path excludes `state` and has exactly `n_steps` states, or fewer when no feasible
     0/±90° continuation of that length exists (the longest prefix found; module doc).
     """
-    feas: dict[tuple[float, float, float, float], bool] = {}
+    move = _Moves(area, actions, step_len)
     fail: dict[tuple[int, int, int], int] = {}     # shared: same lattice for both sides
-    return [lawnmower(state, n_steps, area, actions, step_len, s, _feasible=feas, _fail=fail)
+    return [lawnmower(state, n_steps, area, actions, step_len, s, _moves=move, _fail=fail)
             for s in (STARBOARD, PORT)]

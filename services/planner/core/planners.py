@@ -171,8 +171,8 @@ class _Geometry:
         self.area = area
         self.actions = cfg.actions
         self.step_len = cfg.step
-        self._moves: _BoundedCache = _BoundedCache(200_000)
-        self._pairs: _BoundedCache = _BoundedCache(4096)
+        self._moves: _BoundedCache = _BoundedCache(20_000)
+        self._pairs: _BoundedCache = _BoundedCache(1024)
 
     def moves(self, s: State) -> list[tuple[int, State]]:
         """Feasible moves from s: [(action index, next state)] in action order."""

@@ -1,0 +1,38 @@
+"""`make bench`: run every benchmark and print its figures (medians of repeats).
+
+    python -m bench [NAME ...]     # names: navigation gp planner link
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import time
+
+BENCHES = {
+    "navigation": "bench.bench_navigation",
+    "gp": "bench.bench_gp",
+    "planner": "bench.bench_planner",
+    "link": "bench.bench_link",
+}
+
+
+def main(argv: list[str]) -> int:
+    names = argv or list(BENCHES)
+    unknown = [n for n in names if n not in BENCHES]
+    if unknown:
+        raise KeyError(f"unknown benchmark {unknown}; choose from {sorted(BENCHES)}")
+    failed = []
+    for n in names:
+        print(f"\n=== bench {n} ===", flush=True)
+        t0 = time.perf_counter()
+        mod = importlib.import_module(BENCHES[n])
+        rc = mod.main([]) if hasattr(mod, "main") else 0
+        print(f"=== {n} done in {time.perf_counter() - t0:.1f} s ===", flush=True)
+        if rc:
+            failed.append(n)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

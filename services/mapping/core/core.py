@@ -1,0 +1,219 @@
+"""MappingCore: soundings in, retained samples (gap-free ``seq``) out, GP map on demand.
+
+Frame NED: points are (north, east) m, depths m positive down, times vehicle seconds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.gp import GPParams, LocalGP, PriorLine, SampleSet
+
+__all__ = ["MappingCore", "Sample", "MAX_DEPTH"]
+
+MAX_DEPTH = 1000.0  # m; a sounding deeper than this is rejected as implausible
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One retained sample: ``seq`` (1, 2, ... gap-free), vehicle time ``t`` (s), position
+    ``north``, ``east`` (m) and ``depth`` (m, positive down)."""
+
+    seq: int
+    t: float
+    north: float
+    east: float
+    depth: float
+
+
+class MappingCore:
+    """The mapping service's state: the retained samples and the local GP over them.
+
+    ``area`` (k, 2) is the search polygon (north, east) m; soundings farther than ``margin``
+    metres outside its bounding box are rejected. ``counters`` counts soundings by outcome:
+    ``received``, ``retained``, ``thinned`` (valid, but within ``retain_distance`` of a
+    retained sample), ``rejected_nonfinite``, ``rejected_depth`` (``<= 0`` or ``> 1000`` m),
+    ``rejected_outside``; whole batches: ``rejected_batch``; restores: ``restored``,
+    ``restore_duplicate``, ``restore_rejected``.
+    """
+
+    def __init__(
+        self, params: GPParams, prior: PriorLine, area: np.ndarray, margin: float = 200.0
+    ) -> None:
+        poly = np.asarray(area, dtype=float).reshape(-1, 2)
+        if len(poly) < 3 or not np.all(np.isfinite(poly)):
+            raise ValueError("area must be a polygon of at least 3 finite (north, east) points")
+        self.params = params
+        self.prior = prior
+        self.area = poly
+        self.margin = float(margin)
+        self.lo = poly.min(axis=0)
+        self.hi = poly.max(axis=0)
+        self.samples = SampleSet(params.retain_distance)
+        self.gp = LocalGP(params, prior, self.samples)
+        self.counters: Counter[str] = Counter()
+        for k in (
+            "received", "retained", "thinned", "rejected_nonfinite", "rejected_depth",
+            "rejected_outside", "rejected_batch", "restored", "restore_duplicate",
+            "restore_rejected",
+        ):
+            self.counters[k] = 0
+        self._seqs = np.empty(0, dtype=np.int64)  # seq of each stored sample, in store order
+        self._held: set[int] = set()
+        self.last_seq = 0
+        self.watermark_t = -math.inf
+
+    # ---- ingest ----------------------------------------------------------------------------
+    def ingest(self, t: float, points: np.ndarray, depths: np.ndarray) -> list[Sample]:
+        """Ingest one batch of soundings taken at vehicle time ``t`` (s).
+
+        points (n, 2) m, depths (n,) m. Invalid soundings are rejected and counted (see the
+        class docstring); the rest go through the retention rule, in order. Each retained
+        sample gets the next seq. Returns the new samples in seq order. A malformed batch
+        (shapes, or a non-finite ``t``) is counted in ``rejected_batch`` and raises
+        ``ValueError`` without changing anything.
+        """
+        try:
+            tt = float(t)
+            pts = np.asarray(points, dtype=float)
+            dep = np.asarray(depths, dtype=float)
+            if pts.size == 0 and dep.size == 0:
+                pts = pts.reshape(0, 2)
+                dep = dep.reshape(0)
+            if pts.ndim != 2 or pts.shape[1] != 2 or dep.shape != (len(pts),):
+                raise ValueError(
+                    f"points must be (n, 2) and depths (n,), got {pts.shape} and {dep.shape}"
+                )
+            if not math.isfinite(tt):
+                raise ValueError(f"batch time must be finite, got {t!r}")
+        except (TypeError, ValueError) as e:
+            self.counters["rejected_batch"] += 1
+            raise ValueError(f"rejected soundings batch: {e}") from e
+        n = len(pts)
+        c = self.counters
+        c["received"] += n
+        finite = np.isfinite(pts).all(axis=1) & np.isfinite(dep)
+        c["rejected_nonfinite"] += int(n - finite.sum())
+        with np.errstate(invalid="ignore"):
+            depth_ok = finite & (dep > 0.0) & (dep <= MAX_DEPTH)
+        c["rejected_depth"] += int(finite.sum() - depth_ok.sum())
+        outside = np.maximum(np.maximum(self.lo - pts, pts - self.hi), 0.0)
+        with np.errstate(invalid="ignore"):
+            near = np.hypot(outside[:, 0], outside[:, 1]) <= self.margin
+        ok = depth_ok & near
+        c["rejected_outside"] += int(depth_ok.sum() - ok.sum())
+        cand = np.nonzero(ok)[0]
+        if len(cand):
+            kept = cand[self.samples.add(pts[cand], dep[cand], np.full(len(cand), tt))]
+        else:
+            kept = cand
+        c["retained"] += len(kept)
+        c["thinned"] += len(cand) - len(kept)
+        first = self.last_seq + 1
+        seqs = np.arange(first, first + len(kept), dtype=np.int64)
+        self._record(seqs)
+        self.watermark_t = max(self.watermark_t, tt)
+        return [
+            Sample(int(s), tt, float(p[0]), float(p[1]), float(d))
+            for s, p, d in zip(seqs, pts[kept], dep[kept])
+        ]
+
+    def _record(self, seqs: np.ndarray) -> None:
+        if len(seqs) == 0:
+            return
+        self._seqs = np.concatenate([self._seqs, seqs])
+        self._held.update(int(s) for s in seqs)
+        self.last_seq = max(self.last_seq, int(seqs.max()))
+
+    def restore(self, samples: list[Sample]) -> None:
+        """Reload samples (journal, replica) keeping their seq numbers.
+
+        Idempotent by seq: a seq already held is ignored (counted ``restore_duplicate``).
+        New samples are appended in ascending seq order without the retention rule; ones with
+        non-finite values or ``seq < 1`` are skipped (``restore_rejected``). ``last_seq``
+        becomes the largest seq held; ``watermark_t`` at least the latest restored ``t``.
+        """
+        fresh: dict[int, Sample] = {}
+        for s in samples:
+            seq = int(s.seq)
+            vals = (float(s.t), float(s.north), float(s.east), float(s.depth))
+            if seq < 1 or not all(math.isfinite(v) for v in vals):
+                self.counters["restore_rejected"] += 1
+            elif seq in self._held or seq in fresh:
+                self.counters["restore_duplicate"] += 1
+            else:
+                fresh[seq] = s
+        if not fresh:
+            return
+        order = sorted(fresh)
+        ss = [fresh[q] for q in order]
+        self.samples.extend_retained(
+            np.array([[s.north, s.east] for s in ss], dtype=float),
+            np.array([s.depth for s in ss], dtype=float),
+            np.array([s.t for s in ss], dtype=float),
+        )
+        self._record(np.asarray(order, dtype=np.int64))
+        self.counters["restored"] += len(ss)
+        self.watermark_t = max(self.watermark_t, max(s.t for s in ss))
+
+    # ---- queries ---------------------------------------------------------------------------
+    def predict(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """GP posterior mean (q,) and std (q,) of the depth (m) at points (q, 2)."""
+        return self.gp.predict(points)
+
+    def snapshot(self) -> dict[str, np.ndarray | int]:
+        """All retained samples, copied: ``points`` (k, 2), ``depths`` (k,), ``times`` (k,),
+        ``seqs`` (k,) int64 (store order), and ``seq`` (the last seq)."""
+        return {
+            "points": np.array(self.samples.points),
+            "depths": np.array(self.samples.depths),
+            "times": np.array(self.samples.times),
+            "seqs": self._seqs.copy(),
+            "seq": int(self.last_seq),
+        }
+
+    def samples_list(self) -> list[Sample]:
+        """All retained samples as :class:`Sample` records, in store order."""
+        p = self.samples.points
+        return [
+            Sample(int(q), float(t), float(n), float(e), float(d))
+            for q, t, (n, e), d in zip(self._seqs, self.samples.times, p, self.samples.depths)
+        ]
+
+    def grid_axes(self, spacing: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+        """Grid axes (north, east), ascending, from the area's bounding box minimum in steps
+        of ``spacing`` m, up to and including the maximum where it falls on the grid."""
+        if not spacing > 0:
+            raise ValueError("spacing must be > 0")
+        ext = self.hi - self.lo
+        nn = int(math.floor(ext[0] / spacing + 1e-9)) + 1
+        ne = int(math.floor(ext[1] / spacing + 1e-9)) + 1
+        return self.lo[0] + spacing * np.arange(nn), self.lo[1] + spacing * np.arange(ne)
+
+    def grid(
+        self, spacing: float = 10.0
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Posterior on a grid over the area's bounding box: ``(north (a,), east (b,),
+        mean (a, b), std (a, b))``, m."""
+        north, east = self.grid_axes(spacing)
+        nn, ee = np.meshgrid(north, east, indexing="ij")
+        mean, std = self.gp.predict(np.column_stack([nn.ravel(), ee.ravel()]))
+        shape = (len(north), len(east))
+        return north, east, mean.reshape(shape), std.reshape(shape)
+
+    def isobath(self, level: float, spacing: float = 10.0) -> list[np.ndarray]:
+        """The contour ``mean == level`` of the gridded posterior mean, as polylines
+        (m, 2) of (north, east) m (closed loops repeat their first point)."""
+        import contourpy
+
+        north, east, mean, _ = self.grid(spacing)
+        if len(north) < 2 or len(east) < 2:
+            return []
+        gen = contourpy.contour_generator(
+            x=east, y=north, z=mean, line_type=contourpy.LineType.Separate
+        )
+        return [np.ascontiguousarray(seg[:, ::-1]) for seg in gen.lines(float(level))]

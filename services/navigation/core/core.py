@@ -1,0 +1,403 @@
+"""Navigation core: DVL beam ranges + navigation solution → lake-bed soundings.
+
+Pure (no bus, no clock): navigation solutions and pings are passed in with their vehicle
+times. Geometry follows docs/CONVENTIONS.md through `common.geometry` (NED, ZYX attitude,
+beam i at azimuth α_i from the bow tilted by the janus angle from body +z): beam i of range
+r from the pose (n, e, d, ψ, θ, φ) gives the sounding (n, e, d) + r·R(ψ, θ, φ)·b_i.
+
+Pose at a ping's time t: the navigation solution with exactly that t if there is one,
+otherwise linear interpolation between the bracketing solutions (heading along the shorter
+arc), if they are at most `max_nav_gap_s` apart. A ping newer than the latest solution
+waits (up to `max_wait_s`) for the next one, and is released by `on_nav`; a ping older than
+the buffer, across a gap, or that waited too long has no pose and is counted.
+
+Quality checks, per beam, first failing reason counted in `counters`:
+  invalid_flag  the DVL flagged the beam invalid
+  non_finite    range is NaN or ±inf
+  out_of_range  range outside [min_range, max_range]
+  stuck         the beam reported the exact same range `stuck_pings` pings in a row
+                (counted from the stuck_pings-th repeat on; 0 disables)
+  bad_depth     the sounding is not below the water surface (depth ≤ 0)
+  disagreement  with ≥ 3 beams left, the beam's sounding depth differs from the median of
+                the ping's beams by more than max(disagreement_floor_m,
+                max_beam_disagreement · median)
+Per ping: pings, pending (waited for a nav), no_pose; per nav: nav, nav_rejected
+(non-finite), nav_out_of_order; output: soundings.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_left, insort
+from collections import deque
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from common.geometry import (
+    DEFAULT_AZIMUTHS_DEG,
+    DEFAULT_JANUS_DEG,
+    beam_vectors_body,
+    soundings_from_ranges_batch,
+)
+
+FloatArray = NDArray[np.float64]
+Soundings = tuple[FloatArray, FloatArray, NDArray[np.uint8]]
+
+BEAM_REASONS = ("invalid_flag", "non_finite", "out_of_range", "stuck", "bad_depth",
+                "disagreement")
+COUNTER_NAMES = ("nav", "nav_rejected", "nav_out_of_order", "pings", "pending", "no_pose",
+                 "soundings") + BEAM_REASONS
+
+_TWO_PI = 2.0 * math.pi
+
+
+def _angle_diff(a: float, b: float) -> float:
+    """b - a wrapped to [-π, π)."""
+    return (b - a + math.pi) % _TWO_PI - math.pi
+
+
+def _empty() -> Soundings:
+    return np.empty((0, 2)), np.empty(0), np.empty(0, dtype=np.uint8)
+
+
+class NavigationCore:
+    """Turns DVL pings into soundings using a short buffer of navigation solutions.
+
+    janus_deg, azimuths_deg: beam geometry (degrees). min_range, max_range: accepted slant
+    ranges (m). max_beam_disagreement (fraction) and disagreement_floor_m (m): the beam
+    disagreement test above. stuck_pings: repeats that mark a beam stuck. max_nav_gap_s:
+    the longest interval between two solutions to interpolate across (s). nav_buffer_s:
+    how much navigation history to keep (s). max_wait_s: how long a ping newer than the
+    latest solution may wait for the next one (s; 0 = never wait).
+    """
+
+    def __init__(self, janus_deg: float = DEFAULT_JANUS_DEG,
+                 azimuths_deg: Sequence[float] = DEFAULT_AZIMUTHS_DEG,
+                 min_range: float = 0.5, max_range: float = 80.0,
+                 max_beam_disagreement: float = 0.5, disagreement_floor_m: float = 3.0,
+                 stuck_pings: int = 10, max_nav_gap_s: float = 1.0,
+                 nav_buffer_s: float = 30.0, max_wait_s: float = 0.5) -> None:
+        if not 0 <= min_range < max_range:
+            raise ValueError(f"need 0 <= min_range < max_range, got {min_range}, {max_range}")
+        self.janus_deg = float(janus_deg)
+        self.azimuths_deg = tuple(float(a) for a in azimuths_deg)
+        self.nb = len(self.azimuths_deg)
+        if self.nb > 255:
+            raise ValueError("at most 255 beams")
+        self._body = [tuple(map(float, row))
+                      for row in beam_vectors_body(self.janus_deg, self.azimuths_deg)]
+        self.min_range = float(min_range)
+        self.max_range = float(max_range)
+        self.max_beam_disagreement = float(max_beam_disagreement)
+        self.disagreement_floor_m = float(disagreement_floor_m)
+        self.stuck_pings = int(stuck_pings)
+        self.max_nav_gap_s = float(max_nav_gap_s)
+        self.nav_buffer_s = float(nav_buffer_s)
+        self.max_wait_s = float(max_wait_s)
+        self.counters: dict[str, int] = {k: 0 for k in COUNTER_NAMES}
+        self._nav_t: list[float] = []
+        self._nav: list[tuple[float, float, float, float, float, float, float]] = []
+        self._pending: deque[tuple[float, Any, Any, Any, Any, Any]] = deque()
+        self._stuck_last = [math.nan] * self.nb
+        self._stuck_run = [0] * self.nb
+        self._beam_ids = np.arange(self.nb, dtype=np.uint8)
+
+    # ------------------------------------------------------------------ navigation
+    def on_nav(self, t: float, north: float, east: float, depth: float, heading: float,
+               pitch: float, roll: float, speed: float = 0.0
+               ) -> list[tuple[float, Any, Soundings | None]]:
+        """Add a navigation solution (t s; m; rad; m/s).
+
+        Returns the pings that were waiting for it, as (t, tag, soundings or None) in time
+        order — usually an empty list (pings normally arrive after the nav of their time).
+        """
+        vals = (float(north), float(east), float(depth), float(heading), float(pitch),
+                float(roll), float(speed))
+        t = float(t)
+        if not (math.isfinite(t) and all(math.isfinite(v) for v in vals)):
+            self.counters["nav_rejected"] += 1
+            return []
+        self.counters["nav"] += 1
+        ts = self._nav_t
+        if not ts or t > ts[-1]:
+            ts.append(t)
+            self._nav.append(vals)
+        elif t == ts[-1]:
+            self._nav[-1] = vals
+        else:
+            self.counters["nav_out_of_order"] += 1
+            i = bisect_left(ts, t)
+            if ts[i] == t:
+                self._nav[i] = vals
+            else:
+                insort(ts, t)
+                self._nav.insert(i, vals)
+        # prune old history (in chunks, keeping at least two solutions)
+        if len(ts) > 64 and ts[-1] - ts[32] > self.nav_buffer_s:
+            k = bisect_left(ts, ts[-1] - self.nav_buffer_s)
+            k = min(k, len(ts) - 2)
+            del ts[:k]
+            del self._nav[:k]
+        return self._release()
+
+    def _release(self) -> list[tuple[float, Any, Soundings | None]]:
+        out: list[tuple[float, Any, Soundings | None]] = []
+        if not self._pending:
+            return out
+        newest = self._nav_t[-1]
+        while self._pending:
+            tp, ranges, valid, tag, janus, az = self._pending[0]
+            if tp > newest:
+                break
+            self._pending.popleft()
+            pose = self._pose(tp)
+            if pose is None:
+                self.counters["no_pose"] += 1
+                out.append((tp, tag, None))
+            else:
+                out.append((tp, tag, self._process(pose, ranges, valid, janus, az)))
+        return out
+
+    def expire_pending(self, t_now: float) -> list[tuple[float, Any, None]]:
+        """Drop (and count as no_pose) waiting pings older than t_now - max_wait_s."""
+        out: list[tuple[float, Any, None]] = []
+        while self._pending and self._pending[0][0] < t_now - self.max_wait_s:
+            tp, _, _, tag, _, _ = self._pending.popleft()
+            self.counters["no_pose"] += 1
+            out.append((tp, tag, None))
+        return out
+
+    def _pose(self, t: float) -> tuple[float, float, float, float, float, float] | None:
+        """(north, east, depth, heading, pitch, roll) at time t from the buffer, or None."""
+        ts = self._nav_t
+        if not ts:
+            return None
+        i = bisect_left(ts, t)
+        if i < len(ts) and ts[i] == t:
+            v = self._nav[i]
+            return v[0], v[1], v[2], v[3], v[4], v[5]
+        if i == 0 or i == len(ts):
+            return None
+        t0, t1 = ts[i - 1], ts[i]
+        if t1 - t0 > self.max_nav_gap_s:
+            return None
+        a = self._nav[i - 1]
+        b = self._nav[i]
+        w = (t - t0) / (t1 - t0)
+        return (a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]),
+                a[3] + w * _angle_diff(a[3], b[3]), a[4] + w * (b[4] - a[4]),
+                a[5] + w * (b[5] - a[5]))
+
+    def pose_at(self, t: float) -> tuple[float, float, float, float, float, float] | None:
+        """The interpolated pose (north, east, depth, heading, pitch, roll) at t, or None."""
+        return self._pose(float(t))
+
+    # ------------------------------------------------------------------ pings
+    def on_dvl(self, t: float, ranges: ArrayLike, valid: ArrayLike, tag: Any = None,
+               janus_deg: float | None = None, azimuths_deg: Sequence[float] | None = None
+               ) -> Soundings | None:
+        """One ping at vehicle time t: ranges (nb,) m, valid (nb,) flags.
+
+        Returns (points (k, 2) north/east m, depths (k,) m, beams (k,) uint8) — possibly
+        empty when every beam fails a check — or None when there is no pose for t (counted
+        as no_pose) or the ping waits for a newer nav (counted as pending; it is then
+        returned later by `on_nav`, with `tag`). janus_deg/azimuths_deg override the
+        geometry for this ping (as carried by the DVL message).
+        """
+        self.counters["pings"] += 1
+        t = float(t)
+        if self._pending:
+            self.expire_pending(t)
+        ts = self._nav_t
+        if ts and t > ts[-1] and self.max_wait_s > 0 and t - ts[-1] <= self.max_wait_s \
+                + self.max_nav_gap_s:
+            self.counters["pending"] += 1
+            self._pending.append((t, ranges, valid, tag, janus_deg, azimuths_deg))
+            return None
+        pose = self._pose(t)
+        if pose is None:
+            self.counters["no_pose"] += 1
+            return None
+        return self._process(pose, ranges, valid, janus_deg, azimuths_deg)
+
+    def _geometry(self, janus_deg: float | None, azimuths_deg: Sequence[float] | None
+                  ) -> list[tuple[float, ...]]:
+        if janus_deg is None and azimuths_deg is None:
+            return self._body
+        j = self.janus_deg if janus_deg is None else float(janus_deg)
+        az = self.azimuths_deg if azimuths_deg is None else tuple(azimuths_deg)
+        if len(az) != self.nb:
+            raise ValueError(f"expected {self.nb} azimuths, got {len(az)}")
+        return [tuple(map(float, row)) for row in beam_vectors_body(j, az)]
+
+    def _process(self, pose: tuple[float, float, float, float, float, float],
+                 ranges: Any, valid: Any, janus_deg: float | None,
+                 azimuths_deg: Sequence[float] | None) -> Soundings:
+        nb = self.nb
+        try:
+            rl = [float(x) for x in np.asarray(ranges, dtype=float).reshape(nb)]
+            vl = [bool(x) for x in np.asarray(valid).reshape(nb)]
+        except (ValueError, TypeError):
+            self.counters["non_finite"] += nb
+            return _empty()
+        body = self._geometry(janus_deg, azimuths_deg)
+        n, e, d, h, p, r = pose
+        ch, sh = math.cos(h), math.sin(h)
+        cp, sp = math.cos(p), math.sin(p)
+        cr, sr = math.cos(r), math.sin(r)
+        r00, r01, r02 = ch * cp, ch * sp * sr - sh * cr, ch * sp * cr + sh * sr
+        r10, r11, r12 = sh * cp, sh * sp * sr + ch * cr, sh * sp * cr - ch * sr
+        r20, r21, r22 = -sp, cp * sr, cp * cr
+        c = self.counters
+        kept: list[tuple[int, float, float, float]] = []
+        lo, hi = self.min_range, self.max_range
+        ns = self.stuck_pings
+        for i in range(nb):
+            if not vl[i]:
+                c["invalid_flag"] += 1
+                continue
+            ri = rl[i]
+            if not math.isfinite(ri):
+                c["non_finite"] += 1
+                continue
+            if ri == self._stuck_last[i]:
+                self._stuck_run[i] += 1
+            else:
+                self._stuck_last[i] = ri
+                self._stuck_run[i] = 1
+            if ri < lo or ri > hi:
+                c["out_of_range"] += 1
+                continue
+            if ns > 0 and self._stuck_run[i] >= ns:
+                c["stuck"] += 1
+                continue
+            bx, by, bz = body[i]
+            pn = n + ri * (r00 * bx + r01 * by + r02 * bz)
+            pe = e + ri * (r10 * bx + r11 * by + r12 * bz)
+            pd = d + ri * (r20 * bx + r21 * by + r22 * bz)
+            if not pd > 0:
+                c["bad_depth"] += 1
+                continue
+            kept.append((i, pn, pe, pd))
+        if len(kept) >= 3:
+            ds = sorted(k[3] for k in kept)
+            m = len(ds)
+            med = ds[m // 2] if m % 2 else 0.5 * (ds[m // 2 - 1] + ds[m // 2])
+            tol = max(self.disagreement_floor_m, self.max_beam_disagreement * abs(med))
+            good = [k for k in kept if abs(k[3] - med) <= tol]
+            c["disagreement"] += len(kept) - len(good)
+            kept = good
+        k = len(kept)
+        c["soundings"] += k
+        if k == 0:
+            return _empty()
+        pts = np.array([(q[1], q[2]) for q in kept], dtype=float)
+        dep = np.array([q[3] for q in kept], dtype=float)
+        beams = np.array([q[0] for q in kept], dtype=np.uint8)
+        return pts, dep, beams
+
+    # ------------------------------------------------------------------ batches
+    def process_batch(self, t: ArrayLike, ranges: ArrayLike, valid: ArrayLike
+                      ) -> tuple[FloatArray, FloatArray, NDArray[np.uint8], NDArray[np.intp]]:
+        """Vectorised `on_dvl` for m pings already covered by the nav buffer (no waiting).
+
+        t (m,) s, ranges (m, nb) m, valid (m, nb). Pings must be in time order (the stuck
+        test runs in order). Returns points (k, 2), depths (k,), beams (k,) uint8 and
+        ping (k,) the row of each sounding, ping-major; the same soundings and counters as
+        calling on_dvl on each ping in turn (pings without a pose are counted no_pose).
+        """
+        tt = np.atleast_1d(np.asarray(t, dtype=float))
+        rr = np.asarray(ranges, dtype=float).reshape(tt.shape[0], self.nb)
+        vv = np.asarray(valid).astype(bool).reshape(tt.shape[0], self.nb)
+        m, nb = rr.shape
+        c = self.counters
+        c["pings"] += m
+        if m == 0:
+            e2, e1, eb = _empty()
+            return e2, e1, eb, np.empty(0, dtype=np.intp)
+        pose, has = self._poses(tt)
+        c["no_pose"] += int(m - has.sum())
+
+        ok = np.broadcast_to(has[:, None], (m, nb)).copy()
+        flag_bad = ok & ~vv
+        c["invalid_flag"] += int(flag_bad.sum())
+        ok &= vv
+        fin = np.isfinite(rr)
+        c["non_finite"] += int((ok & ~fin).sum())
+        ok &= fin
+        # stuck run lengths over the eligible (flag valid, finite) samples of each beam
+        stuck = np.zeros((m, nb), dtype=bool)
+        for i in range(nb):
+            rows = np.flatnonzero(ok[:, i])
+            if rows.size == 0:
+                continue
+            vals = rr[rows, i]
+            same = np.empty(rows.size, dtype=bool)
+            same[0] = vals[0] == self._stuck_last[i]
+            same[1:] = vals[1:] == vals[:-1]
+            pos = np.arange(rows.size)
+            start = np.maximum.accumulate(np.where(~same, pos, -1))
+            run = np.where(start < 0, self._stuck_run[i] + pos + 1, pos - start + 1)
+            self._stuck_last[i] = float(vals[-1])
+            self._stuck_run[i] = int(run[-1])
+            if self.stuck_pings > 0:
+                stuck[rows, i] = run >= self.stuck_pings
+        rng_ok = (rr >= self.min_range) & (rr <= self.max_range)
+        c["out_of_range"] += int((ok & ~rng_ok).sum())
+        ok &= rng_ok
+        c["stuck"] += int((ok & stuck).sum())
+        ok &= ~stuck
+
+        safe_r = np.where(ok, rr, 0.0)
+        pts, dep = soundings_from_ranges_batch(pose[:, 0], pose[:, 1], pose[:, 2], pose[:, 3],
+                                               pose[:, 4], pose[:, 5], safe_r, self.janus_deg,
+                                               self.azimuths_deg)
+        pts = pts.reshape(m, nb, 2)
+        dep = dep.reshape(m, nb)
+        dep_ok = dep > 0
+        c["bad_depth"] += int((ok & ~dep_ok).sum())
+        ok &= dep_ok
+        cnt = ok.sum(axis=1)
+        multi = cnt >= 3
+        if np.any(multi):
+            dm = np.where(ok, dep, np.nan)[multi]
+            med = np.nanmedian(dm, axis=1)
+            tol = np.maximum(self.disagreement_floor_m, self.max_beam_disagreement * np.abs(med))
+            bad = ok[multi] & (np.abs(dm - med[:, None]) > tol[:, None])
+            c["disagreement"] += int(bad.sum())
+            okm = ok[multi] & ~bad
+            ok[multi] = okm
+        rows, beams = np.nonzero(ok)
+        c["soundings"] += int(rows.size)
+        return (pts[rows, beams], dep[rows, beams], beams.astype(np.uint8),
+                rows.astype(np.intp))
+
+    def _poses(self, t: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """Poses (m, 6) at times t (m,) and whether each is available."""
+        m = t.shape[0]
+        out = np.zeros((m, 6))
+        if not self._nav_t:
+            return out, np.zeros(m, dtype=bool)
+        ts = np.asarray(self._nav_t)
+        nav = np.asarray(self._nav)
+        i = np.searchsorted(ts, t, side="left")
+        nt = ts.shape[0]
+        ic = np.minimum(i, nt - 1)
+        exact = (i < nt) & (ts[ic] == t)
+        inner = (i > 0) & (i < nt) & ~exact
+        i0 = np.maximum(ic - 1, 0)
+        gap = ts[ic] - ts[i0]
+        inner &= gap <= self.max_nav_gap_s
+        has = exact | inner
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = np.where(inner, (t - ts[i0]) / np.where(gap > 0, gap, 1.0), 0.0)
+        a = nav[i0]
+        b = nav[ic]
+        interp = a[:, :6] + w[:, None] * (b[:, :6] - a[:, :6])
+        dh = (b[:, 3] - a[:, 3] + np.pi) % _TWO_PI - np.pi
+        interp[:, 3] = a[:, 3] + w * dh
+        out = np.where(exact[:, None], b[:, :6], interp)
+        return out, has

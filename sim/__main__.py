@@ -1,0 +1,81 @@
+"""python -m sim — the simulated vehicle computer: listens on TCP as the vehicle would."""
+
+from __future__ import annotations
+
+import os
+import sys
+from typing import Any
+
+from common import bus
+from common.area import Area
+from common.config import clock_factor
+from sim.model import SimModel
+from sim.server import SimVehicleServer
+from sim.terrain import Terrain
+
+import numpy as np
+
+EPILOG = bus.help_epilog(
+    subscribes=["TCP: the gateway's frames (proto/LINK.md): hello, heartbeat, segment"],
+    publishes=["TCP: hello, heartbeat, nav and dvl at [sim] dvl_rate, segment_ack, "
+               "segment_reached, hold, error",
+               "auv/V/health/sim (+ /heartbeat) on zenoh, for supervision only"],
+    serves=["the vehicle link on --listen-tcp HOST:PORT (default 127.0.0.1:5760)"],
+    config_keys=["[sim] terrain, clock, dvl_rate, janus_deg, azimuths_deg, max_range, seed, "
+                 "range_noise, nav_drift, heading_noise_deg, attitude_deg, dropout_prob",
+                 "[vehicle] start, speed, depth", "[area] polygon (the vehicle's geofence)"],
+)
+
+
+class SimNode:
+    def __init__(self, cfg: dict[str, Any], listen: str, terrain_path: str | None,
+                 clock: str | None, dvl_fault: str | None) -> None:
+        path = terrain_path or cfg["sim"]["terrain"]
+        if not path:
+            raise SystemExit("error: no terrain: give --terrain or [sim] terrain")
+        self.terrain = Terrain.load(path)
+        self.model = SimModel(cfg, self.terrain)
+        if dvl_fault:
+            self.model.set_dvl_fault(dvl_fault)
+        host, _, port = listen.rpartition(":")
+        self.server = SimVehicleServer(
+            self.model, Area(np.asarray(cfg["area"]["polygon"], float)),
+            vehicle=cfg["mission"]["vehicle"],
+            clock_factor=clock_factor(clock or cfg["sim"]["clock"]),
+            dvl_rate=cfg["sim"]["dvl_rate"], host=host or "127.0.0.1", port=int(port))
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return dict(self.server.counters)
+
+    @property
+    def vehicle_time(self) -> float:
+        return self.server.vehicle_time
+
+    def start(self, rt: bus.Runtime) -> None:
+        self.server.start()
+
+    def tick(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self.server.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = bus.parser("python -m sim", __doc__.split("—")[1].strip(), EPILOG)
+    bus.add_common_args(p)
+    p.add_argument("--listen-tcp", default=os.environ.get("ISOBATH_SIM_LISTEN",
+                                                          "127.0.0.1:5760"),
+                   help="HOST:PORT the vehicle link listens on")
+    p.add_argument("--terrain", help="terrain .npz (overrides [sim] terrain)")
+    p.add_argument("--clock", help="lockstep | realtime | xFACTOR (overrides [sim] clock)")
+    p.add_argument("--dvl-fault", choices=("off", "stuck", "garbage", "delayed"),
+                   help="start with a DVL fault (for tests)")
+    args = p.parse_args(argv)
+    return bus.serve("sim", args, lambda cfg: SimNode(cfg, args.listen_tcp, args.terrain,
+                                                      args.clock, args.dvl_fault))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

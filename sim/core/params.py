@@ -1,0 +1,80 @@
+"""Parameters of the simulated vehicle, its navigation errors and its DVL."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+
+from common.geometry import DEFAULT_AZIMUTHS_DEG, DEFAULT_JANUS_DEG
+
+# fields that are noise / disturbance sources: `noiseless()` sets them all to zero
+_NOISE_FIELDS = (
+    "range_noise_abs_m", "range_noise_frac", "dropout_prob",
+    "nav_drift_m_per_sqrt_s", "heading_noise_deg", "attitude_noise_deg", "depth_noise_m",
+    "speed_noise_m_s", "roll_amplitude_deg", "pitch_amplitude_deg", "turn_roll_gain",
+    "current_north_m_s", "current_east_m_s",
+)
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Everything the simulated vehicle needs; defaults are a small AUV (the VT 690) on a
+    calm lake. Units in the names; angles in degrees here, radians on the bus.
+
+    Range noise: a beam's reported slant range is r + N(0, σ²) with
+    σ = range_noise_abs_m + range_noise_frac · r (default 0.05 m + 0.5 % of range).
+    Navigation: the reported position is the true one plus a random walk with
+    nav_drift_m_per_sqrt_s per √s on each axis (DVL-aided INS drift: ≈ 0.9 m after
+    30 min at the default); heading, pitch/roll and depth get white noise.
+    Every noise source can be set to zero (`noiseless()`).
+    """
+
+    # kinematics
+    speed: float = 1.6                   # commanded speed (m/s)
+    depth: float = 2.0                   # commanded depth (m)
+    turn_rate_deg_s: float = 9.0         # yaw-rate limit (turn radius ≈ 10 m at 1.6 m/s)
+    yaw_gain: float = 1.0                # commanded yaw rate per heading error (1/s)
+    yaw_time_constant_s: float = 1.0     # yaw-rate response
+    speed_time_constant_s: float = 3.0
+    depth_time_constant_s: float = 5.0
+    lookahead_m: float = 12.0            # line-of-sight lookahead Δ
+    ilos_gain: float = 0.2               # integral LOS gain σ (rejects steady cross currents)
+    accept_radius_m: float = 3.0         # "reached" within this distance of the end
+    loiter_radius_m: float = 30.0
+    max_step_s: float = 0.05             # internal integration step
+    current_north_m_s: float = 0.0       # steady water current
+    current_east_m_s: float = 0.0
+    # attitude disturbance (waves at 2 m depth) and roll in turns
+    roll_amplitude_deg: float = 1.0
+    roll_period_s: float = 6.0
+    pitch_amplitude_deg: float = 0.7
+    pitch_period_s: float = 8.0
+    turn_roll_gain: float = 0.2          # roll (deg) per yaw rate (deg/s)
+    # sensors
+    nav_rate: float = 10.0               # Hz
+    dvl_rate: float = 10.0               # Hz
+    janus_deg: float = DEFAULT_JANUS_DEG
+    azimuths_deg: tuple[float, ...] = field(default=DEFAULT_AZIMUTHS_DEG)
+    min_range: float = 0.5               # m, no bottom lock closer than this
+    max_range: float = 80.0              # m
+    range_noise_abs_m: float = 0.05
+    range_noise_frac: float = 0.005
+    dropout_prob: float = 0.01           # per beam per ping
+    # navigation errors
+    nav_drift_m_per_sqrt_s: float = 0.02
+    heading_noise_deg: float = 0.1
+    attitude_noise_deg: float = 0.05
+    depth_noise_m: float = 0.02
+    speed_noise_m_s: float = 0.01
+    seed: int = 0
+
+    def noiseless(self) -> SimParams:
+        """A copy with every noise and disturbance source set to zero."""
+        return replace(self, **{name: 0.0 for name in _NOISE_FIELDS})
+
+    def with_(self, **changes: object) -> SimParams:
+        """A copy with some fields changed (unknown names raise TypeError)."""
+        known = {f.name for f in fields(self)}
+        unknown = set(changes) - known
+        if unknown:
+            raise TypeError(f"unknown SimParams field(s): {sorted(unknown)}")
+        return replace(self, **changes)  # type: ignore[arg-type]

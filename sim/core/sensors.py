@@ -1,0 +1,181 @@
+"""Simulated navigation solution (DVL-aided INS) and 4-beam DVL ranges.
+
+Pure: the true state, terrain and `np.random.Generator` are arguments. Every call draws a
+fixed number of random numbers, so a run is reproducible from its seed whatever the data.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.geometry import beam_directions_ned
+from sim.core.params import SimParams
+from sim.core.vehicle import VehicleState
+from sim.terrain import Terrain
+
+DVL_FAULTS = (None, "off", "stuck", "garbage", "delayed")
+
+
+@dataclass(frozen=True)
+class NavSolution:
+    """What the vehicle reports as its navigation solution (DESIGN §3.2 auv/V/nav).
+    t s; north, east, depth m; heading in [0, 2π), pitch, roll rad; speed m/s."""
+
+    t: float
+    north: float
+    east: float
+    depth: float
+    heading: float
+    pitch: float
+    roll: float
+    speed: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {"t": self.t, "north": self.north, "east": self.east, "depth": self.depth,
+                "heading": self.heading, "pitch": self.pitch, "roll": self.roll,
+                "speed": self.speed}
+
+
+class NavModel:
+    """True state → reported navigation solution with DVL-aided INS errors.
+
+    Position error: a random walk, nav_drift_m_per_sqrt_s·√dt per step on each axis
+    (slow drift, starts at zero). Heading, pitch, roll, depth and speed: white noise.
+    """
+
+    def __init__(self, params: SimParams) -> None:
+        self.p = params
+        self.err = np.zeros(2)  # current position error (north, east), m
+        self._t_last: float | None = None
+
+    def report(self, state: VehicleState, rng: np.random.Generator) -> NavSolution:
+        p = self.p
+        z = rng.standard_normal(7)
+        if self._t_last is not None:
+            dt = max(state.t - self._t_last, 0.0)
+            self.err += p.nav_drift_m_per_sqrt_s * math.sqrt(dt) * z[:2]
+        self._t_last = state.t
+        return NavSolution(
+            t=state.t,
+            north=state.north + float(self.err[0]),
+            east=state.east + float(self.err[1]),
+            depth=state.depth + p.depth_noise_m * float(z[2]),
+            heading=(state.heading + math.radians(p.heading_noise_deg) * float(z[3]))
+            % (2.0 * math.pi),
+            pitch=state.pitch + math.radians(p.attitude_noise_deg) * float(z[4]),
+            roll=state.roll + math.radians(p.attitude_noise_deg) * float(z[5]),
+            speed=state.speed + p.speed_noise_m_s * float(z[6]),
+        )
+
+
+class DVL:
+    """4-beam DVL ranging to the lake bed.
+
+    `ping` casts each beam from the vehicle's true position with its true attitude, adds
+    range noise σ = range_noise_abs_m + range_noise_frac·r, and reports invalid (NaN, False)
+    where there is no bottom lock: no hit within max_range, hit closer than min_range, dry
+    land or off the grid, or a random dropout (dropout_prob per beam).
+
+    Fault switches (set `fault`): None (healthy); "off" (no bottom lock: all invalid);
+    "stuck" (repeats the last output, flagged valid, exactly); "garbage" (uniform random
+    ranges in [0, 1.5·max_range] flagged valid, some NaN/inf); "delayed" (outputs the ping
+    of `delay_pings` pings ago as if it were current).
+    """
+
+    def __init__(self, params: SimParams, delay_pings: int = 5) -> None:
+        self.p = params
+        self.fault: str | None = None
+        self.delay_pings = int(delay_pings)
+        self._history: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=256)
+        self._last_out: tuple[np.ndarray, np.ndarray] | None = None
+        self.pings = 0
+
+    def set_fault(self, fault: str | None) -> None:
+        if fault not in DVL_FAULTS:
+            raise ValueError(f"unknown DVL fault {fault!r}; one of {DVL_FAULTS}")
+        self.fault = fault
+
+    def _draws(self, rng: np.random.Generator, m: int) -> tuple[np.ndarray, np.ndarray,
+                                                                  np.ndarray]:
+        """Per-ping random numbers, drawn ping by ping in a fixed order (range noise,
+        dropout, fault values), so batched and single pings give identical streams."""
+        nb = len(self.p.azimuths_deg)
+        z = np.empty((m, nb))
+        u = np.empty((m, nb))
+        g = np.empty((m, nb))
+        for k in range(m):
+            z[k] = rng.standard_normal(nb)
+            u[k] = rng.random(nb)
+            g[k] = rng.random(nb)
+        return z, u, g
+
+    def _measure_many(self, states: Sequence[VehicleState], terrain: Terrain,
+                      z: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = self.p
+        m = len(states)
+        nb = len(p.azimuths_deg)
+        pose = np.array([[s.north, s.east, s.depth, s.heading, s.pitch, s.roll]
+                         for s in states], dtype=float).reshape(m, 6)
+        dirs = beam_directions_ned(pose[:, 3], pose[:, 4], pose[:, 5], p.janus_deg,
+                                   p.azimuths_deg).reshape(m * nb, 3)
+        origins = np.repeat(pose[:, :3], nb, axis=0)
+        r, hit = terrain.cast_beams(origins, dirs, p.max_range)
+        r = r.reshape(m, nb)
+        hit = hit.reshape(m, nb)
+        sigma = p.range_noise_abs_m + p.range_noise_frac * np.where(hit, r, 0.0)
+        r = r + sigma * z
+        valid = hit & (r >= p.min_range) & (r <= p.max_range) & ~(u < p.dropout_prob)
+        return np.where(valid, r, np.nan), valid
+
+    def measure(self, state: VehicleState, terrain: Terrain, rng: np.random.Generator
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """A healthy measurement (no fault applied, history untouched): ranges (nb,) m,
+        valid (nb,) bool. Draws the same random numbers as one `ping`."""
+        z, u, _ = self._draws(rng, 1)
+        r, v = self._measure_many([state], terrain, z, u)
+        return r[0], v[0]
+
+    def ping(self, state: VehicleState, terrain: Terrain, rng: np.random.Generator
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """One ping: ranges (nb,) metres (NaN where invalid), valid (nb,) bool."""
+        return self.ping_many([state], terrain, rng)[0]
+
+    def ping_many(self, states: Sequence[VehicleState], terrain: Terrain,
+                  rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Pings at several true states in time order, cast in one batch (much faster than
+        separate calls, and identical to them, random stream included)."""
+        m = len(states)
+        if m == 0:
+            return []
+        z, u, g = self._draws(rng, m)
+        ranges, valid = self._measure_many(states, terrain, z, u)
+        return [self._output(ranges[k], valid[k], g[k]) for k in range(m)]
+
+    def _output(self, ranges: np.ndarray, valid: np.ndarray, g: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        p = self.p
+        nb = ranges.shape[0]
+        self._history.append((ranges.copy(), valid.copy()))
+        self.pings += 1
+        if self.fault == "off":
+            out = (np.full(nb, np.nan), np.zeros(nb, dtype=bool))
+        elif self.fault == "stuck" and self._last_out is not None:
+            out = (self._last_out[0].copy(), self._last_out[1].copy())
+        elif self.fault == "garbage":
+            gr = g * 1.5 * p.max_range
+            gr[g < 0.05] = np.nan
+            gr[g > 0.97] = np.inf
+            out = (gr, np.ones(nb, dtype=bool))
+        elif self.fault == "delayed":
+            k = min(self.delay_pings, len(self._history) - 1)
+            old = self._history[-1 - k]
+            out = (old[0].copy(), old[1].copy())
+        else:
+            out = (ranges.copy(), valid.copy())
+        self._last_out = out
+        return out

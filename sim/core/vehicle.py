@@ -1,0 +1,273 @@
+"""Vehicle kinematics and the line-following controller of the simulated AUV.
+
+Pure: time advances only through `step(dt)`; the random generator (used for the phases of
+the wave-induced roll and pitch) is passed in. Angles are radians, positions metres (NED),
+speeds m/s.
+
+Controller: integral line-of-sight (ILOS) guidance on the commanded segment,
+ψ_d = γ − atan((y + σ·y_int)/Δ) with γ the course of the line, y the cross-track error
+(positive to starboard of the line) and Δ the lookahead; the commanded yaw rate
+k·(ψ_d − ψ) is limited to the turn-rate limit and followed with a first-order lag, so a
+90° turn takes real time (≈ 10 s) and distance. A segment is reached when the vehicle is
+within `accept_radius_m` of its end or past the end along the line; afterwards the vehicle
+holds the line's course until it gets a new command.
+
+Integration runs on a fixed time grid (t0 + k·max_step_s) whatever the caller's steps; a
+state between grid points is an uncommitted partial step from the last grid point. So the
+trajectory does not depend on how time is chunked (advance(100) equals 1000 × advance(0.1)),
+and events are detected at grid points.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from sim.core.params import SimParams
+
+TWO_PI = 2.0 * math.pi
+
+
+def _wrap(a: float) -> float:
+    """Wrap an angle to [-π, π)."""
+    return (a + math.pi) % TWO_PI - math.pi
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """True vehicle state. t s; north, east, depth m; heading, pitch, roll rad (heading in
+    [0, 2π)); speed m/s through the water; yaw_rate rad/s."""
+
+    t: float
+    north: float
+    east: float
+    depth: float
+    heading: float
+    pitch: float
+    roll: float
+    speed: float
+    yaw_rate: float = 0.0
+
+
+class _Dyn:
+    """Integrated state (mutable, copied for partial steps)."""
+
+    __slots__ = ("n", "e", "d", "psi", "r", "u", "ddot", "y_int")
+
+    def __init__(self, n: float, e: float, d: float, psi: float, r: float, u: float,
+                 ddot: float, y_int: float) -> None:
+        self.n, self.e, self.d, self.psi = n, e, d, psi
+        self.r, self.u, self.ddot, self.y_int = r, u, ddot, y_int
+
+    def copy(self) -> _Dyn:
+        return _Dyn(self.n, self.e, self.d, self.psi, self.r, self.u, self.ddot, self.y_int)
+
+
+class Vehicle:
+    """The simulated AUV: kinematics, depth/speed loops and the segment follower.
+
+    Modes: "idle" (no command yet: keep heading), "segment" (follow start→end),
+    "hold" (keep a heading; entered by `hold()` or after a segment is reached),
+    "loiter" (circle a centre clockwise at `loiter_radius_m`).
+    """
+
+    def __init__(self, params: SimParams, north: float, east: float, heading: float,
+                 rng: np.random.Generator, t: float = 0.0, depth: float | None = None,
+                 speed: float = 0.0) -> None:
+        if not params.max_step_s > 0:
+            raise ValueError("max_step_s must be positive")
+        self.p = params
+        self._t0 = float(t)
+        self._k = 0  # committed grid steps
+        self._t = float(t)  # time of the reported (view) state
+        d0 = float(params.depth if depth is None else depth)
+        self._x = _Dyn(float(north), float(east), d0, float(heading) % TWO_PI, 0.0,
+                       float(speed), 0.0, 0.0)
+        self._view = self._x
+        self._cmd_speed = params.speed
+        self._cmd_depth = params.depth
+        self._roll_phase = float(rng.uniform(0.0, TWO_PI))
+        self._pitch_phase = float(rng.uniform(0.0, TWO_PI))
+        self.mode = "idle"
+        self._hold_heading = self._x.psi
+        self._seg_start = np.zeros(2)
+        self._seg_end = np.zeros(2)
+        self._seg_course = 0.0
+        self._seg_len = 0.0
+        self._loiter_center = np.zeros(2)
+        self._loiter_radius = params.loiter_radius_m
+        self.reached = False
+
+    # ------------------------------------------------------------------ commands
+    def set_segment(self, start: ArrayLike, end: ArrayLike, speed: float | None = None) -> None:
+        """Follow the line start→end ((2,) north/east, m) at `speed` (m/s, default
+        params.speed). A zero-length segment counts as reached at once."""
+        s = np.asarray(start, dtype=float).reshape(2)
+        e = np.asarray(end, dtype=float).reshape(2)
+        if not (np.all(np.isfinite(s)) and np.all(np.isfinite(e))):
+            raise ValueError("segment start/end must be finite")
+        if speed is not None and not (math.isfinite(speed) and speed > 0):
+            raise ValueError(f"segment speed must be positive, got {speed}")
+        self._seg_start, self._seg_end = s, e
+        d = e - s
+        self._seg_len = float(math.hypot(d[0], d[1]))
+        self._seg_course = math.atan2(d[1], d[0]) if self._seg_len > 0 else self._view.psi
+        self._x.y_int = 0.0
+        self._view.y_int = 0.0
+        self._cmd_speed = self.p.speed if speed is None else float(speed)
+        self.mode = "segment"
+        self.reached = False
+
+    def hold(self, heading: float | None = None) -> None:
+        """Keep the current heading (or `heading`, rad) at the commanded speed."""
+        self.mode = "hold"
+        self._hold_heading = self._view.psi if heading is None else float(heading) % TWO_PI
+
+    def loiter(self, center: ArrayLike | None = None, radius: float | None = None) -> None:
+        """Circle `center` ((2,) north/east, default the current position) clockwise."""
+        c = (np.array([self._view.n, self._view.e]) if center is None
+             else np.asarray(center, dtype=float).reshape(2))
+        self._loiter_center = c
+        self._loiter_radius = float(self.p.loiter_radius_m if radius is None else radius)
+        self.mode = "loiter"
+
+    def set_speed(self, speed: float) -> None:
+        self._cmd_speed = float(speed)
+
+    def set_depth(self, depth: float) -> None:
+        self._cmd_depth = float(depth)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def state(self) -> VehicleState:
+        v = self._view
+        pitch, roll = self._attitude(self._t, v)
+        return VehicleState(t=self._t, north=v.n, east=v.e, depth=v.d, heading=v.psi,
+                            pitch=pitch, roll=roll, speed=v.u, yaw_rate=v.r)
+
+    @property
+    def t(self) -> float:
+        return self._t
+
+    @property
+    def segment(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._seg_start.copy(), self._seg_end.copy()
+
+    def along_cross(self, x: _Dyn | None = None) -> tuple[float, float]:
+        """(along-track distance from the segment start, cross-track error positive to
+        starboard of the line), metres."""
+        x = self._view if x is None else x
+        dn = x.n - self._seg_start[0]
+        de = x.e - self._seg_start[1]
+        c, s = math.cos(self._seg_course), math.sin(self._seg_course)
+        return dn * c + de * s, -dn * s + de * c
+
+    # ------------------------------------------------------------------ dynamics
+    def _attitude(self, t: float, x: _Dyn) -> tuple[float, float]:
+        p = self.p
+        roll = (math.radians(p.roll_amplitude_deg)
+                * math.sin(TWO_PI * t / p.roll_period_s + self._roll_phase)
+                + p.turn_roll_gain * x.r)
+        pitch = (math.radians(p.pitch_amplitude_deg)
+                 * math.sin(TWO_PI * t / p.pitch_period_s + self._pitch_phase))
+        if x.u > 0.1:
+            pitch -= math.atan2(x.ddot, x.u)  # nose down while descending
+        return pitch, roll
+
+    def _desired_heading(self, x: _Dyn, h: float) -> float:
+        if self.mode == "segment":
+            _, y = self.along_cross(x)
+            delta = self.p.lookahead_m
+            sig = self.p.ilos_gain
+            ye = y + sig * x.y_int
+            if sig > 0 and abs(y) < 0.25 * delta:  # integrate only near the line
+                x.y_int += h * delta * y / (delta * delta + ye * ye)
+            return self._seg_course - math.atan2(ye, delta)
+        if self.mode == "loiter":
+            dn = x.n - self._loiter_center[0]
+            de = x.e - self._loiter_center[1]
+            rho = math.hypot(dn, de)
+            if rho < 1e-9:
+                return x.psi
+            phi = math.atan2(de, dn)
+            # clockwise tangent, turned inwards when outside the circle
+            return phi + 0.5 * math.pi + math.atan2(rho - self._loiter_radius,
+                                                    self.p.lookahead_m)
+        return self._hold_heading
+
+    def _integrate(self, x: _Dyn, h: float) -> None:
+        """One explicit step of length h (s) applied to x in place."""
+        p = self.p
+        rmax = math.radians(p.turn_rate_deg_s)
+        psi_d = self._desired_heading(x, h)
+        err = _wrap(psi_d - x.psi)
+        r_cmd = max(-rmax, min(rmax, p.yaw_gain * err))
+        a = h / p.yaw_time_constant_s if p.yaw_time_constant_s > 0 else 1.0
+        x.r += (r_cmd - x.r) * min(a, 1.0)
+        x.r = max(-rmax, min(rmax, x.r))
+        x.psi = (x.psi + x.r * h) % TWO_PI
+        au = h / p.speed_time_constant_s if p.speed_time_constant_s > 0 else 1.0
+        x.u += (self._cmd_speed - x.u) * min(au, 1.0)
+        ad = h / p.depth_time_constant_s if p.depth_time_constant_s > 0 else 1.0
+        dd = (self._cmd_depth - x.d) * min(ad, 1.0)
+        x.ddot = dd / h if h > 0 else 0.0
+        x.d += dd
+        x.n += (x.u * math.cos(x.psi) + p.current_north_m_s) * h
+        x.e += (x.u * math.sin(x.psi) + p.current_east_m_s) * h
+
+    def _reached_at(self, x: _Dyn) -> bool:
+        if self.mode != "segment":
+            return False
+        along, _ = self.along_cross(x)
+        dist = math.hypot(x.n - self._seg_end[0], x.e - self._seg_end[1])
+        return dist <= self.p.accept_radius_m or along >= self._seg_len
+
+    def _grid(self, k: int) -> float:
+        return self._t0 + k * self.p.max_step_s
+
+    def step(self, dt: float, stop_on_reach: bool = False) -> list[str]:
+        """Advance the true state by dt seconds. Returns the events that occurred, e.g.
+        ["reached"]. With stop_on_reach, returns at the grid step where the segment is
+        reached (state.t may then be earlier than t + dt)."""
+        if not (math.isfinite(dt) and dt >= 0):
+            raise ValueError(f"dt must be finite and >= 0, got {dt}")
+        return self.step_to(self._t + dt, stop_on_reach)
+
+    def step_to(self, t_end: float, stop_on_reach: bool = False) -> list[str]:
+        """Advance to the absolute vehicle time t_end (s); state.t equals t_end exactly on
+        return (unless stopped on reach). Returns the events, as `step`."""
+        if not math.isfinite(t_end) or t_end < self._t:
+            raise ValueError(f"t_end must be finite and >= t ({self._t}), got {t_end}")
+        events: list[str] = []
+        if self.mode == "segment" and self._reached_at(self._view):
+            self._on_reached(events)
+            if stop_on_reach:
+                return events
+        h = self.p.max_step_s
+        while self._grid(self._k + 1) <= t_end:
+            self._integrate(self._x, h)
+            self._k += 1
+            self._view = self._x
+            self._t = self._grid(self._k)
+            if self.mode == "segment" and self._reached_at(self._x):
+                self._on_reached(events)
+                if stop_on_reach:
+                    return events
+        tg = self._grid(self._k)
+        if t_end > tg:
+            part = self._x.copy()
+            self._integrate(part, t_end - tg)
+            self._view = part
+        else:
+            self._view = self._x
+        self._t = t_end
+        return events
+
+    def _on_reached(self, events: list[str]) -> None:
+        self.reached = True
+        events.append("reached")
+        self.mode = "hold"
+        self._hold_heading = self._seg_course % TWO_PI

@@ -1,0 +1,112 @@
+"""Real processes for integration tests: a router on a free port, services started with
+`python -m`, readiness by liveliness token, SIGTERM at the end with exit codes asserted."""
+
+from __future__ import annotations
+
+import queue
+import signal
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common import config as mcfg
+from isobath import procs
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+class Stack:
+    def __init__(self, tmp: Path, overrides: dict | None = None) -> None:
+        self.tmp = tmp
+        self.cfg = mcfg.load(REPO / "configs" / "claytor.toml", overrides or {})
+        self.cfg_path = tmp / "mission.toml"
+        self.cfg_path.write_text(mcfg.dumps(self.cfg))
+        self.vehicle = self.cfg["mission"]["vehicle"]
+        self.router_port = procs.free_port()
+        self.router = f"tcp/127.0.0.1:{self.router_port}"
+        self.ps = procs.ProcessSet(tmp / "logs")
+        self.ps.start("router", "common.router", ["--config", str(self.cfg_path), "--listen",
+                                                  self.router])
+        self._session_cm = zenoh.open(procs.client_config(self.router))
+        self.session = self._session_cm.__enter__()
+        self.live = procs.Liveliness(self.session, self.vehicle)
+        self.live.wait("router", 30, self.ps)
+
+    def start(self, name: str, module: str | None = None, extra: list[str] | None = None,
+              wait: bool = True) -> procs.Proc:
+        p = self.ps.start(name, module or f"services.{name}",
+                          procs.service_args(self.cfg_path, self.router, extra))
+        if wait:
+            self.live.wait(name, 30, self.ps)
+        return p
+
+    def subscribe(self, key: str) -> queue.Queue:
+        q: queue.Queue = queue.Queue()
+        sub = self.session.declare_subscriber(key, lambda s: q.put(
+            (str(s.key_expr), s.payload.to_bytes())))
+        self._subs = getattr(self, "_subs", []) + [sub]
+        return q
+
+    def stop(self, name: str, timeout: float = 5.0) -> tuple[int | None, float]:
+        return self.ps.stop(name, timeout)
+
+    def close(self) -> dict:
+        for s in getattr(self, "_subs", []):
+            s.undeclare()
+        self.live.undeclare()
+        res = {}
+        for n in procs.stop_order():
+            if n in self.ps.procs and self.ps.procs[n].alive():
+                res[n] = self.ps.stop(n)
+        self._session_cm.__exit__(None, None, None)
+        return res
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {p.name} ---\n{p.tail(60)}" for p in self.ps.procs.values())
+
+
+@pytest.fixture
+def stack_factory(tmp_path, request):
+    stacks = []
+
+    def make(overrides: dict | None = None) -> Stack:
+        s = Stack(tmp_path, overrides)
+        stacks.append(s)
+        return s
+    yield make
+    for s in stacks:
+        failed = request.node.rep_call.failed if hasattr(request.node, "rep_call") else False
+        if failed:
+            print(s.logs())
+        for p in s.ps.procs.values():
+            if p.alive():
+                p.popen.send_signal(signal.SIGKILL)
+        try:
+            s.close()
+        except Exception:
+            pass
+
+
+@pytest.hookimpl(hookwrapper=True, tryfirst=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    rep = outcome.get_result()
+    setattr(item, "rep_" + rep.when, rep)
+
+
+def get_until(q: queue.Queue, pred, timeout: float = 15.0):
+    """Pop (key, payload) until pred(key, payload) returns a truthy value; return it."""
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError("expected message did not arrive")
+        try:
+            key, payload = q.get(timeout=left)
+        except queue.Empty:
+            continue
+        r = pred(key, payload)
+        if r:
+            return r
