@@ -242,7 +242,9 @@ class Vehicle:
         if not math.isfinite(t_end) or t_end < self._t:
             raise ValueError(f"t_end must be finite and >= t ({self._t}), got {t_end}")
         events: list[str] = []
-        if self.mode == "segment" and self._reached_at(self._view):
+        # a segment that is already reached when commanded (checked on the committed grid
+        # state, so the event time does not depend on how time is chunked)
+        if self.mode == "segment" and self._reached_at(self._x):
             self._on_reached(events)
             if stop_on_reach:
                 return events

@@ -172,17 +172,13 @@ def test_dvl_noise_and_dropouts_statistics() -> None:
     rng = np.random.default_rng(4)
     st = state_at(h=0.0, p=0.0, r=0.0)
     true = 18.0 / math.cos(math.radians(30.0))
-    rs, oks = [], []
-    for _ in range(1500):
-        r, ok = dvl.ping(st, terrain, rng)
-        rs.append(r)
-        oks.append(ok)
-    rs = np.array(rs)
-    oks = np.array(oks)
+    out = dvl.ping_many([st] * 3000, terrain, rng)
+    rs = np.array([o[0] for o in out])
+    oks = np.array([o[1] for o in out])
     assert 0.08 < 1 - oks.mean() < 0.12
     res = rs[oks] - true
     assert abs(res.mean()) < 0.01
-    assert res.std() == pytest.approx(0.05 + 0.005 * true, rel=0.08)
+    assert res.std() == pytest.approx(0.05 + 0.005 * true, rel=0.06)
 
 
 def test_dvl_faults() -> None:
@@ -277,3 +273,47 @@ def test_noiseless_sim_to_navigation_is_exact(terrain: Terrain) -> None:
     depths = np.concatenate(depths)
     assert pts.shape[0] == 4 * 401
     np.testing.assert_allclose(depths, terrain.depth_at(pts), rtol=0, atol=1e-6)
+
+
+def test_simcore_does_not_depend_on_how_time_is_chunked() -> None:
+    """advance(long) equals many short advances: same navs, pings and event times."""
+    terrain = plane()
+    segs = [((0, 0), (20, 5)), ((20, 5), (20, 25)), ((20, 25), (0, 20))]
+
+    def run(chunk: float | None) -> list:
+        sim = SimCore(SimParams(seed=2), terrain, (0.0, 0.0, 0.0))
+        sim.vehicle.set_segment(*segs[0])
+        out, k = [], 0
+        while sim.t < 35.0:
+            o = sim.advance(35.0 - sim.t if chunk is None else chunk, stop_on_reach=True)
+            out += o
+            if o and getattr(o[-1], "name", "") == "reached":
+                k += 1
+                if k < len(segs):
+                    sim.vehicle.set_segment(*segs[k])
+        return out
+
+    ref = run(None)
+    assert sum(getattr(o, "name", "") == "reached" for o in ref) >= 2
+    for chunk in (0.1, 1.0 / 30.0):
+        out = run(chunk)
+        assert len(out) == len(ref)
+        for x, y in zip(ref, out, strict=True):
+            if isinstance(x, DvlPing):
+                assert (x.t, x.ping) == (y.t, y.ping)
+                np.testing.assert_array_equal(x.ranges, y.ranges)
+            else:
+                assert x == y
+
+
+def test_dvl_ping_many_equals_single_pings() -> None:
+    terrain = plane()
+    states = [state_at(n=3.0 * k, e=-2.0 * k, h=0.1 * k) for k in range(30)]
+    a, b = DVL(SimParams()), DVL(SimParams())
+    ra, rb = np.random.default_rng(5), np.random.default_rng(5)
+    many = a.ping_many(states, terrain, ra)
+    single = [b.ping(s, terrain, rb) for s in states]
+    for (r1, v1), (r2, v2) in zip(many, single, strict=True):
+        np.testing.assert_array_equal(r1, r2)
+        np.testing.assert_array_equal(v1, v2)
+    assert ra.random() == rb.random()
