@@ -373,7 +373,8 @@ class LocalGP:
     _BUCKET = 4
     # Cap on the elements of one stacked batch (memory bound: 8e6 float64 = 64 MB).
     _MAX_BATCH_ELEMS = 4_000_000
-    _TILE_BUCKET = 4
+    _TILE_BUCKET = (4, 4)  # (core, annulus) size rounding of the per-tile stage
+    _PREDICT_CHUNK = 40_000  # queries per tiled pass (memory bound)
 
     def __init__(self, params: GPParams, prior: PriorLine, samples: SampleSet) -> None:
         if not (params.sigma_f > 0 and params.length_scale > 0 and params.sigma_n > 0):
@@ -392,7 +393,7 @@ class LocalGP:
         self._resid = np.empty(0)
         self._resid_src: tuple[int, int] = (-1, -1)
         self._tile = min(15.0, max(self._radius / 3.0, 1.0))
-        self._cache: dict[bytes, tuple[float, float, np.ndarray]] = {}
+        self._cache: dict[bytes, list] = {}  # type: ignore[type-arg]
         self._cache_tag: tuple[int, int] = (-1, -1)
 
     # ---- helpers -------------------------------------------------------------------------
@@ -420,7 +421,9 @@ class LocalGP:
         d2 *= self._sf2
         return d2
 
-    def _buckets(self, sizes: np.ndarray, bucket: int | None = None) -> list[tuple[int, np.ndarray]]:
+    def _buckets(
+        self, sizes: np.ndarray, bucket: int | None = None
+    ) -> list[tuple[int, np.ndarray]]:
         """Group item indices with ``sizes > 0`` by ``sizes`` rounded up to a multiple of
         ``_BUCKET``, split to respect the memory cap. Returns ``[(padded_size, items)]``."""
         has = np.nonzero(sizes > 0)[0]
@@ -433,7 +436,7 @@ class LocalGP:
         padded = padded[order]
         cuts = np.nonzero(np.diff(padded))[0] + 1
         out: list[tuple[int, np.ndarray]] = []
-        for g, p in zip(np.split(has, cuts), np.split(padded, cuts)):
+        for g, p in zip(np.split(has, cuts), np.split(padded, cuts), strict=True):
             n = int(p[0])
             per = max(1, self._MAX_BATCH_ELEMS // ((n + 2) * (n + 2)))
             for s in range(0, len(g), per):
@@ -543,11 +546,13 @@ class LocalGP:
 
         Queries are binned into square tiles of side ``tile``. In a tile, the samples in every
         query's neighbourhood form the *core* C; those in some but not all form the *annulus*
-        A. One bordered Cholesky per tile of ``[[K_CC + s_n^2 I], [K_AC], [r_C^T], [K_TC]]``
-        conditions everything on the core; each query then adds only its own part of the
-        annulus, rho, through the Schur complement ``K_AA + s_n^2 I - W W^T`` (one small
-        bordered Cholesky per query). Block Gaussian elimination: the result is the exact GP
-        on each query's own neighbourhood.
+        A. Per tile: ``L = chol(K_CC + s_n^2 I)`` and ``[W; z; V] = L^-1 [K_CA, r_C, K_CT]``
+        (batched forward substitution) condition the annulus, the residuals and the tile's
+        queries on the core, giving the core-only posterior and the Schur complements
+        ``S = K_AA + s_n^2 I - W^T W``, ``c = K_AT - W^T V``, ``r' = r_A - W^T z``. Each query
+        then adds only its own annulus samples rho: one small bordered Cholesky of
+        ``[[S_rho], [r'_rho^T], [c_rho^T]]``. This is block Gaussian elimination, so the result
+        is the exact GP on each query's own neighbourhood (to round-off).
         """
         Q = len(q)
         sf2, sn2, R = self._sf2, self._sn2, self._radius
@@ -558,7 +563,6 @@ class LocalGP:
         resid = self.residuals()
         pts = self.samples.points
         far = self._far
-        bq = self._BUCKET
 
         # -- tiles
         cell = np.floor(q / tile).astype(np.int64)
@@ -594,7 +598,7 @@ class LocalGP:
         de -= xs[:, 1, None]
         de *= de
         dn += de
-        mem = dn <= R * R  # (P, tmax): is the sample in the neighbourhood of tile query j
+        mem = dn < R * R  # (P, tmax): is the sample in the neighbourhood of tile query j
         nmem = mem.sum(axis=1)
         keep = nmem > 0
         gi, si, mem, nmem = gi[keep], si[keep], mem[keep], nmem[keep]
@@ -609,9 +613,9 @@ class LocalGP:
         pos = np.where(ann, pos - nc[gi], pos)  # position within core / within annulus
 
         # -- per-tile stage, batched over tiles of like sizes
-        tb = self._TILE_BUCKET
+        tb, ta = self._TILE_BUCKET
         NCb = -(-nc // tb) * tb
-        NAb = -(-na // tb) * tb
+        NAb = -(-na // ta) * ta
         has = np.nonzero(nc + na > 0)[0]
         key = NCb[has] * 100_003 + NAb[has]
         order = np.argsort(key, kind="stable")
@@ -654,7 +658,6 @@ class LocalGP:
             Xa[pg[pa], pp[pa]] = pts[ps[pa]]
             ra[pg[pa], pp[pa]] = resid[ps[pa]]
             XT = qpad[g]
-            N = NC + NA + 1 + TT
             # core block, and the rows [annulus, residual, queries] against the core
             Acc = self._kexp(_sqdist_stack(Xc, Xc))
             d = np.arange(NC)
@@ -789,7 +792,16 @@ class LocalGP:
         mean = prior and std = sigma_f. The std excludes the sounding noise.
         """
         q = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 2))
-        mean, var = self._tiled(q, self._tile)
+        if len(q) <= self._PREDICT_CHUNK:
+            mean, var = self._tiled(q, self._tile)
+        else:  # bounded memory: spatially coherent chunks
+            cell = np.floor(q / self._tile)
+            order = np.lexsort((cell[:, 1], cell[:, 0]))
+            mean = np.empty(len(q))
+            var = np.empty(len(q))
+            for s in range(0, len(q), self._PREDICT_CHUNK):
+                idx = order[s : s + self._PREDICT_CHUNK]
+                mean[idx], var[idx] = self._tiled(q[idx], self._tile)
         return mean, np.sqrt(np.maximum(var, 0.0))
 
     def std_with_fantasy(self, points: np.ndarray, fantasy: np.ndarray) -> np.ndarray:
@@ -862,7 +874,7 @@ class LocalGP:
             pre = np.asarray(prefix, dtype=float).reshape(-1, 2)
             Z = np.concatenate([pre, q])
             p = len(pre)
-        sf2, sn2, R = self._sf2, self._sn2, self._radius
+        sn2, R = self._sn2, self._radius
         cache = self._cache_for_version()
         keys = [q[i].tobytes() for i in range(m)]
         ents = [cache.get(k) for k in keys]
@@ -898,7 +910,7 @@ class LocalGP:
             need = [i for i in upd if ents[i][3] is None]  # type: ignore[index]
             if need:
                 fac = self._precision(q[need], [ents[i][2] for i in need])  # type: ignore[index]
-                for i, f in zip(need, fac):
+                for i, f in zip(need, fac, strict=True):
                     ents[i][3] = f  # type: ignore[index]
             B = len(upd)
             N = max(len(ents[i][2]) for i in upd)  # type: ignore[index]
@@ -906,14 +918,16 @@ class LocalGP:
             Xs = np.full((B, N, 2), self._far)
             Pst = np.zeros((B, N, N))
             ast = np.zeros((B, N))
-            F = np.full((B, FM, 2), self._far)
             for j, i in enumerate(upd):
                 X, P, a = ents[i][3]  # type: ignore[index]
                 n = len(a)
                 Xs[j, :n] = X
                 Pst[j, :n, :n] = P
                 ast[j, :n] = a
-                F[j, : nf[i]] = Z[ok[i]]
+            F = np.full((B, FM, 2), self._far)
+            fr, fc = np.nonzero(ok[upd])
+            _, fpos = _ragged_positions(fr, B)
+            F[fr, fpos] = Z[fc]
             # one kernel evaluation: rows [samples, fantasy] x columns [fantasy, point]
             Fq = np.concatenate([F, q[upd][:, None, :]], axis=1)
             K = self._kexp(_sqdist_stack(np.concatenate([Xs, F], axis=1), Fq))
@@ -925,8 +939,11 @@ class LocalGP:
             dd = np.arange(FM)
             C[:, dd, dd] += sn2
             c = K[:, N:, FM] - np.matmul(Ksf_t, ast[:, :, None])[:, :, 0]
-            x = np.linalg.solve(C, c[:, :, None])
-            var[upd] -= np.matmul(c[:, None, :], x)[:, 0, 0]
+            if FM == 1:
+                var[upd] -= c[:, 0] * c[:, 0] / C[:, 0, 0]
+            else:
+                x = np.linalg.solve(C, c[:, :, None])
+                var[upd] -= np.matmul(c[:, None, :], x)[:, 0, 0]
         var = np.maximum(var, 0.0)
         # One more noisy observation at the point itself: 1/var' = 1/var + 1/s_n^2.
         var_after = var * sn2 / (var + sn2)

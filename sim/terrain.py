@@ -42,12 +42,13 @@ def _check_axis(name: str, axis: Any) -> FloatArray:
     return a
 
 
-@dataclass
+@dataclass(eq=False)
 class Terrain:
     """A bathymetry grid.
 
     north (nn,), east (ne,): node coordinates in metres, strictly ascending.
     depth (nn, ne): metres, positive down; ≤ 0 or NaN is dry land.
+    The arrays are validated private copies and read-only (make a new Terrain to change).
     """
 
     north: FloatArray
@@ -66,10 +67,12 @@ class Terrain:
             raise TerrainError(
                 f"terrain 'depth' shape {d.shape} must be (len(north), len(east)) = "
                 f"({self.north.shape[0]}, {self.east.shape[0]})")
-        d = d.astype(float)
+        d = d.astype(float)  # a private copy
         if np.any(np.isinf(d)):
             raise TerrainError("terrain 'depth' must not contain inf (use NaN for dry land)")
         self.depth = d
+        for a in (self.north, self.east, self.depth):
+            a.setflags(write=False)
 
     # ------------------------------------------------------------------ files
     @classmethod
@@ -98,12 +101,11 @@ class Terrain:
 
     # ------------------------------------------------------------------ queries
     def _max_depth(self) -> float:
-        """Deepest node (m), cached per depth array; -inf for an all-dry grid."""
-        key = (id(self.depth), self.depth.shape)
+        """Deepest node (m), cached (the arrays are read-only); -inf for an all-NaN grid."""
         cache = self.__dict__.get("_maxd_cache")
-        if cache is None or cache[0] != key:
+        if cache is None or cache[0] is not self.depth:
             fin = self.depth[np.isfinite(self.depth)]
-            cache = (key, float(fin.max()) if fin.size else -np.inf)
+            cache = (self.depth, float(fin.max()) if fin.size else -np.inf)
             self.__dict__["_maxd_cache"] = cache
         return cache[1]
 

@@ -82,10 +82,11 @@ def test_retention_matches_brute_force_including_within_batch() -> None:
     got = [ss.add(b, np.full(len(b), 10.0), np.full(len(b), float(i)))
            for i, b in enumerate(batches)]
     want = _brute_retention(batches, 6.0)
-    for g, w in zip(got, want):
+    for g, w in zip(got, want, strict=True):
         np.testing.assert_array_equal(g, w)
     assert len(ss) == sum(len(w) for w in want)
-    np.testing.assert_array_equal(ss.points, np.vstack([b[w] for b, w in zip(batches, want)]))
+    kept = [b[w] for b, w in zip(batches, want, strict=True)]
+    np.testing.assert_array_equal(ss.points, np.vstack(kept))
     np.testing.assert_array_equal(ss.times, np.concatenate(
         [np.full(len(w), float(i)) for i, w in enumerate(want)]))
 
@@ -100,7 +101,7 @@ def test_retention_property_lattice(cells: list[tuple[int, int]], split: int) ->
     parts = np.array_split(pts, split)
     ss = SampleSet(6.0)
     got = [ss.add(b, np.ones(len(b)), np.zeros(len(b))) for b in parts]
-    for g, w in zip(got, _brute_retention(parts, 6.0)):
+    for g, w in zip(got, _brute_retention(parts, 6.0), strict=True):
         np.testing.assert_array_equal(g, w)
     P = ss.points
     d2 = ((P[:, None] - P[None]) ** 2).sum(-1) + np.eye(len(P)) * 1e9
@@ -167,11 +168,11 @@ def test_neighbours_match_brute_force(nq: int) -> None:
     ss.add(rng.uniform(0, 200, (3000, 2)), np.ones(3000), np.zeros(3000))
     q = rng.uniform(-20, 220, (nq, 2))
     got = ss.neighbours(q, 25.0)
-    for g, w in zip(got, _brute_neighbours(ss.points, q, 25.0)):
+    for g, w in zip(got, _brute_neighbours(ss.points, q, 25.0), strict=True):
         np.testing.assert_array_equal(g, w)
     # appended samples (the brute-force tail of the index) are found too
     ss.add(rng.uniform(0, 200, (40, 2)), np.ones(40), np.zeros(40))
-    for g, w in zip(ss.neighbours(q, 25.0), _brute_neighbours(ss.points, q, 25.0)):
+    for g, w in zip(ss.neighbours(q, 25.0), _brute_neighbours(ss.points, q, 25.0), strict=True):
         np.testing.assert_array_equal(g, w)
 
 

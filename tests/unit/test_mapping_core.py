@@ -94,7 +94,7 @@ def test_restore_idempotent_and_continues_seq() -> None:
     for key in ("points", "depths", "times", "seqs"):
         np.testing.assert_array_equal(b.snapshot()[key], a.snapshot()[key])
     q = rng.uniform(0, 400, (50, 2))
-    for x, y in zip(a.predict(q), b.predict(q)):
+    for x, y in zip(a.predict(q), b.predict(q), strict=True):
         np.testing.assert_allclose(x, y, atol=1e-12)
     # retention respects restored samples, and seqs continue after the restored ones
     near = np.array([[journal[0].north + 1.0, journal[0].east]])

@@ -154,11 +154,12 @@ def test_memoized_paths_give_identical_answers(world: SampleSet) -> None:
     gp = LocalGP(PARAMS, PRIOR, ss)
     paths = [_random_path(rng, m, np.array([150.0, 100.0])) for m in (5, 30, 5)]
     paths.append(np.vstack([paths[0][:3], paths[1][:4]]))  # mixes known and new points
+    paths.append(np.column_stack([np.full(6, 150.0), 40.0 + 30.0 * np.arange(6)]))  # straight
     first = [path_rewards(gp, p, 15.0, BETA) for p in paths]
     for _ in range(2):
-        for p, r in zip(paths, first):
+        for p, r in zip(paths, first, strict=True):
             np.testing.assert_allclose(path_rewards(gp, p, 15.0, BETA), r, atol=1e-10, rtol=0)
-    for p, r in zip(paths, first):
+    for p, r in zip(paths, first, strict=True):
         np.testing.assert_allclose(r, _reference_rewards(ss, p, 15.0), atol=1e-9, rtol=0)
     ss.add(paths[0][1:2] + 0.5, [3.0], [1.0])  # a sample right on the path
     after = path_rewards(gp, paths[0], 15.0, BETA)

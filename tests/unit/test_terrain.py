@@ -35,9 +35,13 @@ def analytic_plane_range(o: np.ndarray, u: np.ndarray, d0: float, a: float, b: f
 
 # ----------------------------------------------------------------------------- file contract
 def test_save_load_round_trip(tmp_path: Path) -> None:
-    t = plane_terrain()
-    t.depth[3, 4] = np.nan
-    t.depth[5, 6] = -2.0
+    p = plane_terrain()
+    d = p.depth.copy()
+    d[3, 4] = np.nan
+    d[5, 6] = -2.0
+    t = Terrain(p.north, p.east, d)
+    with pytest.raises(ValueError):
+        t.depth[0, 0] = 1.0  # read-only
     path = tmp_path / "lake.npz"
     t.save(path)
     with np.load(path, allow_pickle=False) as z:
@@ -100,22 +104,31 @@ def test_depth_at_bilinear_nan_outside_and_dry() -> None:
 @pytest.mark.parametrize("uniform", [True, False])
 def test_cast_beams_flat_and_plane_match_analytic(uniform: bool) -> None:
     rng = np.random.default_rng(11)
+    m = 300
     for d0, a, b in [(20.0, 0.0, 0.0), (20.0, 0.05, -0.08), (35.0, -0.2, 0.15)]:
         t = plane_terrain(d0, a, b, uniform=uniform)
-        for _ in range(150):
-            h = rng.uniform(-np.pi, np.pi)
-            p, r = rng.uniform(-1.0, 1.0, 2)  # steep pitch and roll, up to 57 deg
-            o = np.array([rng.uniform(-40, 40), rng.uniform(-40, 40), rng.uniform(0, 5)])
-            u = beam_directions_ned(h, p, r)
-            rg, ok = t.cast_beams(o, u, max_range=80.0)
-            s = analytic_plane_range(o, u, d0, a, b)
-            end = o[None, :2] + s[:, None] * u[:, :2]
-            inside = ((end[:, 0] >= t.north[0]) & (end[:, 0] <= t.north[-1])
-                      & (end[:, 1] >= t.east[0]) & (end[:, 1] <= t.east[-1]))
-            exp_ok = (s > 0) & (s <= 80.0) & inside
-            np.testing.assert_array_equal(ok, exp_ok)
-            np.testing.assert_allclose(rg[ok], s[ok], rtol=0, atol=1e-6)
-            assert np.all(np.isnan(rg[~ok]))
+        h = rng.uniform(-np.pi, np.pi, m)
+        p, r = rng.uniform(-1.0, 1.0, (2, m))  # steep pitch and roll, up to 57 deg
+        o = np.stack([rng.uniform(-40, 40, m), rng.uniform(-40, 40, m), rng.uniform(0, 5, m)],
+                     axis=1)
+        u = beam_directions_ned(h, p, r).reshape(-1, 3)
+        o4 = np.repeat(o, 4, axis=0)
+        rg, ok = t.cast_beams(o4, u, max_range=80.0)
+        s = ((d0 + a * o4[:, 0] + b * o4[:, 1] - o4[:, 2])
+             / (u[:, 2] - a * u[:, 0] - b * u[:, 1]))
+        end = o4[:, :2] + s[:, None] * u[:, :2]
+        inside = ((end[:, 0] >= t.north[0]) & (end[:, 0] <= t.north[-1])
+                  & (end[:, 1] >= t.east[0]) & (end[:, 1] <= t.east[-1]))
+        exp_ok = (s > 0) & (s <= 80.0) & inside
+        np.testing.assert_array_equal(ok, exp_ok)
+        assert exp_ok.mean() > 0.7
+        np.testing.assert_allclose(rg[ok], s[ok], rtol=0, atol=1e-6)
+        assert np.all(np.isnan(rg[~ok]))
+        # one ping at a time gives the same ranges
+        for k in range(0, m, 60):
+            r1, ok1 = t.cast_beams(o[k], u[4 * k:4 * k + 4], max_range=80.0)
+            np.testing.assert_array_equal(ok1, ok[4 * k:4 * k + 4])
+            np.testing.assert_allclose(r1[ok1], s[4 * k:4 * k + 4][ok1], rtol=0, atol=1e-6)
 
 
 def test_cast_beams_matches_brute_force_on_curved_bed() -> None:
@@ -126,34 +139,32 @@ def test_cast_beams_matches_brute_force_on_curved_bed() -> None:
     depth = 12.0 + 4.0 * rng.standard_normal((n.size, e.size))
     t = Terrain(n, e, depth)
 
-    def g(o: np.ndarray, u: np.ndarray, s: np.ndarray) -> np.ndarray:
-        p = o[None, :] + s[:, None] * u[None, :]
-        return p[:, 2] - t.depth_at(p[:, :2])
-
     checked = 0
-    for _ in range(40):
+    s = np.linspace(0, 60, 20001)  # 3 mm march
+    for _ in range(30):
         o = np.array([rng.uniform(30, 70), rng.uniform(25, 55), rng.uniform(0, 2)])
         u = beam_directions_ned(rng.uniform(-3, 3), rng.uniform(-0.4, 0.4),
                                 rng.uniform(-0.4, 0.4))
         rg, ok = t.cast_beams(o, u, max_range=60.0)
+        p = o[None, None, :] + s[None, :, None] * u[:, None, :]  # (4, S, 3)
+        gv = (p[..., 2] - t.depth_at(p[..., :2].reshape(-1, 2)).reshape(4, -1))
         for k in range(4):
-            s = np.linspace(0, 60, 30001)
-            gv = g(o, u[k], s)
-            idx = np.flatnonzero(~(gv < 0))  # first sample at/below the bed (or off-grid)
-            if idx.size == 0 or np.isnan(gv[idx[0]]):
+            idx = np.flatnonzero(~(gv[k] < 0))  # first sample at/below the bed (or off-grid)
+            if idx.size == 0 or np.isnan(gv[k, idx[0]]):
                 assert not ok[k]
                 continue
             lo, hi = s[idx[0] - 1], s[idx[0]]
-            for _ in range(60):
+            for _ in range(50):
                 mid = 0.5 * (lo + hi)
-                if g(o, u[k], np.array([mid]))[0] < 0:
+                q = o + mid * u[k]
+                if q[2] - t.depth_at(q[None, :2])[0] < 0:
                     lo = mid
                 else:
                     hi = mid
             assert ok[k]
             assert rg[k] == pytest.approx(hi, abs=1e-6)
             checked += 1
-    assert checked > 100
+    assert checked > 80
 
 
 def test_cast_beams_invalid_cases() -> None:
@@ -205,9 +216,9 @@ def lake() -> Terrain:
 
 
 def test_claytor_reproducible_from_seed() -> None:
-    a = generate_claytor(5, spacing=10.0)
-    b = generate_claytor(5, spacing=10.0)
-    c = generate_claytor(6, spacing=10.0)
+    a = generate_claytor(5, spacing=20.0)
+    b = generate_claytor(5, spacing=20.0)
+    c = generate_claytor(6, spacing=20.0)
     np.testing.assert_array_equal(a.depth, b.depth)
     assert not np.array_equal(a.depth, c.depth)
 

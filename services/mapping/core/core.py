@@ -119,7 +119,7 @@ class MappingCore:
         self.watermark_t = max(self.watermark_t, tt)
         return [
             Sample(int(s), tt, float(p[0]), float(p[1]), float(d))
-            for s, p, d in zip(seqs, pts[kept], dep[kept])
+            for s, p, d in zip(seqs, pts[kept], dep[kept], strict=True)
         ]
 
     def _record(self, seqs: np.ndarray) -> None:
@@ -178,10 +178,10 @@ class MappingCore:
 
     def samples_list(self) -> list[Sample]:
         """All retained samples as :class:`Sample` records, in store order."""
-        p = self.samples.points
+        ss = self.samples
         return [
             Sample(int(q), float(t), float(n), float(e), float(d))
-            for q, t, (n, e), d in zip(self._seqs, self.samples.times, p, self.samples.depths)
+            for q, t, (n, e), d in zip(self._seqs, ss.times, ss.points, ss.depths, strict=True)
         ]
 
     def grid_axes(self, spacing: float = 10.0) -> tuple[np.ndarray, np.ndarray]:

@@ -26,6 +26,13 @@ lawnmower (as full paths; ties go to the remainder) and is replaced only by a st
 better path; the result is the incumbent. Hence chosen_value >= remainder_value and
 chosen_value >= lawnmower_value exactly (Prop. 4.2's hypotheses, DESIGN §3.3).
 
+`mcts` is the same search with V = J_n (no terminal reward): its chosen/remainder values
+are J of the first n states only (so the hypotheses are not expected to hold), its
+lawnmower_value is still B_l(s_k), and its terminal is still filled in (the best pair from
+the chosen path's end) for the contingency. `exhaustive` evaluates every feasible n-step
+sequence with the same incumbents (the reference); `lawnmower` follows the best root
+lawnmower chosen at k = 0.
+
 A state from which no lawnmower of the remaining length exists (it points into a corner)
 cannot be certified: rollouts ending there are worth −inf. Dead-end short paths too.
 

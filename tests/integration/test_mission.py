@@ -1,0 +1,58 @@
+"""`isobath mission` end to end: every service a process, a short lockstep mission, the
+mission folder checked (summary fields, exit codes, the MCAP log's contents)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import msgpack
+
+from services.logger.core.recorder import read_log
+
+from .conftest import REPO
+
+SUMMARY_FIELDS = ["planner", "steps", "seed", "cumulative_reward", "lower_bound_to_go",
+                  "certified_bound", "initial_bound", "final_reward", "hypotheses_held",
+                  "planning_time_s", "soundings", "samples", "distance_m", "isobath"]
+
+
+def test_short_lockstep_mission_writes_the_mission_folder(tmp_path):
+    out = tmp_path / "mission"
+    steps = 6
+    r = subprocess.run([sys.executable, "-m", "isobath", "mission", "--planner", "lawnmower",
+                        "--steps", str(steps), "--seed", "1", "--out", str(out),
+                        "--timeout", "240"], cwd=REPO, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-4000:]
+    s = json.loads((out / "summary.json").read_text())
+    for f in SUMMARY_FIELDS:
+        assert f in s, f"summary lacks {f}"
+    assert s["planner"] == "lawnmower" and s["steps"] == steps and s["seed"] == 1
+    assert len(s["cumulative_reward"]) == steps
+    assert len(s["lower_bound_to_go"]) == steps + 1 and s["lower_bound_to_go"][-1] == 0.0
+    assert s["initial_bound"] == s["lower_bound_to_go"][0]
+    assert s["certified_bound"] >= s["initial_bound"]
+    assert s["soundings"]["published"] == s["soundings"]["ingested"] > 0
+    assert s["samples"] > 0 and s["distance_m"] > 0.8 * steps * 30.0
+    assert set(s["isobath"]) >= {"level", "f1", "mean_distance_m", "within_10m"}
+    assert all(c["exit"] == 0 and c["stop_s"] < 2.0 for c in s["exit_codes"].values()), \
+        s["exit_codes"]
+    assert (out / "report.md").exists() and (out / "posterior.png").exists()
+
+    # the log holds the whole mission: every data key, segments in strictly increasing seq
+    by_key: dict[str, list[dict]] = {}
+    for key, payload, _, _ in read_log(out):
+        by_key.setdefault(key, []).append(msgpack.unpackb(payload))
+    v = "auv/690"
+    for k in ("nav", "dvl", "soundings", "map/samples", "map/watermark", "plan/segment",
+              "plan/epoch", "plan/bound", "vehicle/event"):
+        assert by_key.get(f"{v}/{k}"), f"log has no {k}"
+    seqs = [m["seq"] for m in by_key[f"{v}/plan/segment"]]
+    assert seqs == sorted(set(seqs)) and len(seqs) == steps
+    samples = [m["seq"] for m in by_key[f"{v}/map/samples"]]
+    assert samples == list(range(1, s["samples"] + 1))
+    reached = [m for m in by_key[f"{v}/vehicle/event"] if m["kind"] == "segment_reached"]
+    assert [m["seq"] for m in reached] == seqs
+    assert any(m["kind"] == "mission_complete" for m in by_key[f"{v}/vehicle/event"])
