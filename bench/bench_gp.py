@@ -64,13 +64,24 @@ def grid(spacing: float = 5.0) -> np.ndarray:
     return np.column_stack([nn.ravel(), ee.ravel()])
 
 
+CPU: list[float] = []  # CPU-time median of the last median_time call
+
+
 def median_time(fn: Callable[[], object], repeats: int) -> float:
-    ts = []
+    """Median wall time (s) of ``repeats`` calls; the CPU-time median goes to ``CPU[0]`` (on a
+    shared machine the CPU figure is the steadier one)."""
+    ts, cs = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
+    CPU[:] = [statistics.median(cs)]
     return statistics.median(ts)
+
+
+def cpu_note(work: float) -> str:
+    return f"[cpu time: {work / CPU[0]:,.0f}/s]"
 
 
 def random_path(rng: np.random.Generator, m: int, step: float = 30.0) -> np.ndarray:
@@ -103,7 +114,7 @@ def main() -> None:
           f"neighbourhood size median {np.median(counts):.0f} max {counts.max()}")
     ours = len(q) / t
     print(f"(1) local GP predict        {ours:12,.0f} points/s  ({t * 1e3:.1f} ms per grid)"
-          f"   target >= 100,000")
+          f"   target >= 100,000  {cpu_note(len(q))}")
 
     # (2) retention
     pts, dep = lawnmower_soundings(np.random.default_rng(args.seed + 1))
@@ -130,7 +141,8 @@ def main() -> None:
     for name, fn in (("per ping (4)", per_ping), ("batches of 10,000", big_batch),
                      ("MappingCore.ingest, per ping", core_ingest)):
         t = median_time(fn, R)
-        print(f"(2) retention, {name:<29s}{len(pts) / t:12,.0f} soundings/s   target >= 20,000")
+        print(f"(2) retention, {name:<29s}{len(pts) / t:12,.0f} soundings/s   target >= 20,000"
+              f"  {cpu_note(len(pts))}")
 
     # (3) scikit-learn exact GP on the same data
     from sklearn.gaussian_process import GaussianProcessRegressor
@@ -186,9 +198,10 @@ def main() -> None:
                 path_rewards(g, p, 15.0, 2.0)
 
         tc = median_time(cold, R)
+        nc = cpu_note(n_paths)
         tw = median_time(warm, R)
-        print(f"(4) path_rewards, {m:3d}-point paths: {n_paths / tc:9,.0f} calls/s first sight, "
-              f"{n_paths / tw:9,.0f} calls/s repeated")
+        print(f"(4) path_rewards, {m:3d}-point paths: {n_paths / tc:9,.0f} calls/s first sight "
+              f"{nc}, {n_paths / tw:9,.0f} calls/s repeated {cpu_note(n_paths)}")
 
 
 if __name__ == "__main__":

@@ -1,10 +1,21 @@
 """Planner benchmark: epoch wall time, MCTS iterations/s, value vs the exhaustive optimum.
 
-    python -m bench.bench_planner [--quick]
+    python -m bench.bench_planner [--quick] [--no-standin] [--budgets 300,2000]
 
-Uses `CoverageObjective`, a cheap deterministic stand-in for the GP path reward with
-diminishing returns (it is NOT in the shipped code path; tests import it from here). The
-lead swaps in the real objective later: anything with `path_value(points, prefix)`.
+Part 1, the real objective (the shipped code path): planning states from a real mission.
+A short in-process lawnmower mission on the default lake (`configs/claytor.toml`) runs the
+cores — `sim.model.SimModel` stepped at 0.1 s along the lawnmower planner's segments,
+`NavigationCore` for the soundings, `MappingCore.ingest` for retention — and at steps
+k = 5, 10, …, 60 keeps (root state, the samples of t <= arrival at the root). At each state
+one `mcts-tr` epoch at the default budget is timed (GP objective construction included,
+as in `RecedingHorizon.plan`) and its chosen value compared with the `exhaustive` optimum
+of the same horizon-5 problem (same remaining mission, no previous plan). One state is
+also planned with the reference code (plain `path_reward`, reference geometry) at 300
+iterations: the "before" time, in the same run.
+
+Part 2 (skipped with --no-standin): the same figures on `CoverageObjective`, a cheap
+deterministic stand-in with diminishing returns (NOT in the shipped code path; tests
+import it from here).
 """
 
 from __future__ import annotations
@@ -13,13 +24,17 @@ import argparse
 import math
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from common import config
 from common.area import Area
-from services.planner.core import Budget, State, make_planner
+from common.gp import LocalGP, SampleSet
+from services.planner.core import Budget, PlannerConfig, State, fastgeom, make_planner
 
 # The default lake-like test area: a non-convex polygon (a bay to the south-east), metres.
 BENCH_POLYGON = [[0.0, 0.0], [0.0, 420.0], [180.0, 420.0], [180.0, 300.0], [330.0, 300.0],
@@ -158,21 +173,185 @@ def _epochs(area: Area, start: State, mission: int, horizon: int, iterations: in
           f"hypotheses held: {held}")
 
 
+# ------------------------------------------------------------------ the real objective
+MISSION_FILE = "configs/claytor.toml"
+STATE_STEPS = tuple(range(5, 61, 5))      # planning states: roots at these mission steps
+NAV_MAX_WAIT_S = 5.0                      # as services/navigation/node.py
+
+
+@dataclass
+class PlanningState:
+    """A root state at mission step k with the samples of t <= its arrival time."""
+
+    k: int
+    root: State
+    samples: SampleSet
+
+
+def mission_states(cfg: dict, ks: Sequence[int] = STATE_STEPS) -> list[PlanningState]:
+    """Run the lawnmower mission in process (sim, navigation and mapping cores; no bus, no
+    network) up to max(ks) steps and return the planning states at steps ks."""
+    from services.mapping.core import MappingCore
+    from services.navigation.core import NavigationCore
+    from services.planner.engine import GPObjective, gp_params, prefix_set
+    from sim.model import SimModel
+    from sim.terrain import Terrain
+
+    sim, veh, pl = cfg["sim"], cfg["vehicle"], cfg["planner"]
+    params, prior = gp_params(cfg)
+    area = Area(np.asarray(cfg["area"]["polygon"], float))
+    n0, e0, hdeg = veh["start"]
+    s0 = State(math.radians(hdeg), float(n0), float(e0))
+    steps = int(cfg["mission"]["steps"])
+    planner = make_planner("lawnmower", **pl)
+    empty = GPObjective(LocalGP(params, prior, SampleSet(params.retain_distance)),
+                        cfg["mission"]["level"], cfg["objective"]["beta"])
+    path = [s0] + planner.plan(s0, 0, steps, empty, area, None,
+                               np.random.default_rng(0)).full
+    model = SimModel(cfg, Terrain.load(sim["terrain"]))
+    nav = NavigationCore(janus_deg=sim["janus_deg"], azimuths_deg=sim["azimuths_deg"],
+                         max_range=sim["max_range"], max_wait_s=NAV_MAX_WAIT_S)
+    mapping = MappingCore(params, prior, np.asarray(cfg["area"]["polygon"], float))
+    dt = 1.0 / float(sim["dvl_rate"])
+    arrivals: list[float] = []
+    for k in range(max(ks)):
+        a, b = path[k], path[k + 1]
+        model.set_segment(np.array([a[1], a[2]]), np.array([b[1], b[2]]), veh["speed"],
+                          veh["depth"])
+        while True:
+            events = model.step(dt)
+            nv = model.nav()
+            for t, _, out in nav.on_nav(nv["t"], nv["north"], nv["east"], nv["depth"],
+                                        nv["heading"], nv["pitch"], nv["roll"], nv["speed"]):
+                if out is not None:
+                    mapping.ingest(t, out[0], out[1])
+            ping = model.ping()
+            if ping is not None:
+                out = nav.on_dvl(ping["t"], ping["ranges"], ping["valid"].astype(bool),
+                                 tag=ping["ping"], janus_deg=ping["janus_deg"],
+                                 azimuths_deg=ping["azimuths_deg"])
+                if out is not None:
+                    mapping.ingest(ping["t"], out[0], out[1])
+            if "reached" in events:
+                arrivals.append(model.t)
+                break
+    return [PlanningState(k, path[k], prefix_set(mapping.samples, arrivals[k - 1],
+                                                 params.retain_distance)) for k in ks]
+
+
+@contextmanager
+def reference_code() -> Iterator[None]:
+    """Plan with the reference code: no compiled geometry (lawnmower, moves)."""
+    saved = fastgeom.AVAILABLE
+    fastgeom.AVAILABLE = False
+    try:
+        yield
+    finally:
+        fastgeom.AVAILABLE = saved
+
+
+def real_epoch(cfg: dict, st: PlanningState, kind: str, iterations: int | None,
+               fast: bool = True) -> tuple[float, object]:
+    """One epoch at st as `RecedingHorizon.plan` runs it (no previous plan); returns
+    (wall seconds including the objective's construction, PlanResult)."""
+    from services.planner.engine import GPObjective, gp_params
+
+    pl = cfg["planner"]
+    params, prior = gp_params(cfg)
+    area = Area(np.asarray(cfg["area"]["polygon"], float))
+    planner = make_planner(kind, **pl)
+    t = time.perf_counter()
+    obj = GPObjective(LocalGP(params, prior, st.samples), cfg["mission"]["level"],
+                      cfg["objective"]["beta"], fast=fast)
+    budget = Budget(iterations=iterations if iterations is not None else int(pl["budget"]))
+    res = planner.plan(st.root, st.k, int(cfg["mission"]["steps"]), obj, area, None,
+                       np.random.default_rng([int(pl["seed"]), st.k]), budget)
+    return time.perf_counter() - t, res
+
+
+def _pct(xs: list[float], q: float) -> float:
+    ys = sorted(xs)
+    return ys[min(len(ys) - 1, int(math.ceil(q * len(ys))) - 1)]
+
+
+def bench_real(budgets: Sequence[int], ks: Sequence[int] = STATE_STEPS) -> None:
+    from services.planner import fastobjective
+    from services.planner.engine import RecedingHorizon
+
+    cfg = config.load(MISSION_FILE)
+    default = int(cfg["planner"]["budget"])
+    t0 = time.perf_counter()
+    RecedingHorizon(cfg)                     # compiles / loads the kernels (warm-up)
+    t_warm = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    states = mission_states(cfg, ks)
+    print(f"real objective: {MISSION_FILE}, {cfg['mission']['steps']}-step mission, "
+          f"horizon {cfg['planner']['horizon']}, default budget {default} iterations; "
+          f"compiled kernels: {fastgeom.AVAILABLE and fastobjective.AVAILABLE} "
+          f"(warm-up {t_warm:.1f} s)")
+    print(f"  in-process lawnmower mission to step {max(ks)}: {time.perf_counter() - t0:.1f} s;"
+          f" {len(states)} planning states, {len(states[0].samples)}..."
+          f"{len(states[-1].samples)} samples")
+    budgets = sorted(set([default, *budgets]))
+    times: dict[int, list[float]] = {b: [] for b in budgets}
+    its: dict[int, list[int]] = {b: [] for b in budgets}
+    ratios: dict[int, list[float]] = {b: [] for b in budgets}
+    t_ex: list[float] = []
+    for st in states:
+        tx, ref = real_epoch(cfg, st, "exhaustive", None)
+        t_ex.append(tx)
+        row = (f"  k={st.k:2d} {len(st.samples):4d} samples: opt {ref.chosen_value:7.2f} "
+               f"(B {ref.lawnmower_value:6.2f}, {ref.iterations:5d} paths, {tx:4.1f} s) |")
+        for b in budgets:
+            dt, res = real_epoch(cfg, st, "mcts-tr", b)
+            times[b].append(dt)
+            its[b].append(res.iterations)
+            ratios[b].append(res.chosen_value / ref.chosen_value if ref.chosen_value else 1.0)
+            row += f" {b}: {ratios[b][-1]:.3f} {dt:4.2f} s"
+        print(row, flush=True)
+    for b in budgets:
+        tt, r = times[b], ratios[b]
+        tag = " (default)" if b == default else ""
+        print(f"  mcts-tr {b:5d} iterations{tag}: epoch median {statistics.median(tt):.3f} s, "
+              f"p95 {_pct(tt, 0.95):.3f} s, {sum(its[b]) / sum(tt):5.0f} it/s; value / "
+              f"exhaustive median {statistics.median(r):.4f}, min {min(r):.4f}")
+    print(f"  exhaustive: median {statistics.median(t_ex):.1f} s per state")
+    # before/after on one state: the reference code at the old default budget (300)
+    st = states[0]
+    with reference_code():
+        t_ref, r_ref = real_epoch(cfg, st, "mcts-tr", 300, fast=False)
+    t_new, r_new = real_epoch(cfg, st, "mcts-tr", 300)
+    same = r_ref.path == r_new.path and r_ref.terminal == r_new.terminal
+    print(f"  before/after at k={st.k}, 300 iterations: reference code {t_ref:.2f} s, "
+          f"compiled {t_new:.3f} s ({t_ref / t_new:.0f}x); same plan: {same}, "
+          f"|value difference| {abs(r_ref.chosen_value - r_new.chosen_value):.1e}")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer states and epochs")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-standin", action="store_true", help="skip the stand-in objective")
+    ap.add_argument("--budgets", default="300,2000",
+                    help="MCTS budgets besides the default (comma-separated)")
     args = ap.parse_args(argv)
+    budgets = [int(b) for b in args.budgets.split(",") if b]
+    bench_real(budgets, STATE_STEPS[:4] if args.quick else STATE_STEPS)
+    if args.no_standin:
+        return
+    print("\nstand-in objective (CoverageObjective)")
+    default = PlannerConfig().budget
     area = Area(BENCH_POLYGON)
     rng = np.random.default_rng(args.seed)
     start = State(math.radians(90.0), 60.0, 40.0)
     print(f"area: {area!r}; stand-in objective: CoverageObjective (10 m cells, R = 25 m)")
 
-    mission = 40 if args.quick else 100
+    mission = 40
     print(f"\nreceding-horizon mission of {mission} steps from "
-          f"{tuple(round(x, 2) for x in start)}, horizon 5, default budget (300 iterations)")
+          f"{tuple(round(x, 2) for x in start)}, horizon 5, default budget ({default} "
+          "iterations)")
     for name in ("mcts-tr", "mcts", "lawnmower"):
-        _epochs(area, start, mission, 5, 300, args.seed, name)
+        _epochs(area, start, mission, 5, default, args.seed, name)
 
     # a single epoch at several budgets: wall time and iterations/s
     print("\nsingle epoch at k = 0, 100 steps to go, horizon 5")
@@ -186,9 +365,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  budget {b:5d}: {dt * 1e3:8.1f} ms, {res.iterations / dt:6.0f} it/s, "
               f"V {res.chosen_value:.2f}, B {res.lawnmower_value:.2f}")
 
-    n_states = 3 if args.quick else 6
-    states = random_states(area, n_states, rng, margin=20.0)
-    _quality(area, states, 30 if args.quick else 40, 5, [100, 300, 1000, 3000], args.seed)
+    states = random_states(area, 3, rng, margin=20.0)
+    _quality(area, states, 30, 5, [100, 300, 1000, 3000], args.seed)
 
 
 if __name__ == "__main__":

@@ -84,6 +84,8 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
         # a peer listens on an ephemeral loopback port so others can link to it directly
         conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(args.multicast_scouting)))
+    if os.environ.get("ISOBATH_PEER_MESH", "1") == "0":
+        conf.insert_json5("scouting/gossip/autoconnect", '{"router": [], "peer": ["router"]}')
     # a hung process loses its liveliness token in ~2 s instead of 10 s
     conf.insert_json5("transport/link/tx/lease", "2000")
     return conf
@@ -143,6 +145,23 @@ class Runtime:
             except Exception:  # never let an exception make the subscriber deaf silently
                 self.counters["callback_errors"] += 1
         self._handles.append(self.session.declare_subscriber(key, cb))
+
+    def subscribe_ordered(self, keyexpr: str,
+                          handlers: dict[str, Callable[[str, bytes], None]]) -> None:
+        """One subscriber for several keys whose relative order matters (e.g. nav before
+        the DVL ping of the same time). zenoh-python may run the callbacks of *different*
+        subscribers concurrently, so their relative order is not kept; one subscriber's
+        callbacks arrive in order. `keyexpr` must cover every key in `handlers`; samples
+        on other keys it matches are ignored."""
+        def cb(sample: zenoh.Sample) -> None:
+            try:
+                key = str(sample.key_expr)
+                h = handlers.get(key)
+                if h is not None:
+                    self._enqueue(h, (key, sample.payload.to_bytes()))
+            except Exception:
+                self.counters["callback_errors"] += 1
+        self._handles.append(self.session.declare_subscriber(keyexpr, cb))
 
     def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
         """`handler(query)` runs in the loop thread; reply with `reply()`."""

@@ -14,15 +14,17 @@ Frame: NED, a horizontal point is ``(north, east)`` in metres; depth is positive
 - :class:`LocalGP` — the local GP: a prediction at ``p`` is the *exact* GP on the retained
   samples within ``local_radius`` of ``p`` (``d <= local_radius``), noise ``sigma_n``.
 
-Implementation notes (speed without approximation):
+Implementation notes (speed without approximation; every path is the exact GP on each
+query's own neighbourhood, to round-off):
 
-- Queries are grouped by the size ``n`` of their neighbourhood and factorized as a stack with
-  one batched LAPACK call. Each query's matrix is *bordered* with the residual vector and the
-  cross-covariance vector, ``[[K + s_n^2 I, r, k], [r^T, c_r, 0], [k^T, 0, c_k]]``; its
-  Cholesky factor carries ``z = L^-1 r`` and ``v = L^-1 k`` in its last two rows, so no
-  separate triangular solves are needed: ``mean = m + v.z`` and ``var = s_f^2 - v.v``.
-- Kernel values between samples are computed once per batch and spatial chunk and gathered,
-  because ``exp`` dominates otherwise.
+- Stacked small matrices go through one batched LAPACK call per size bucket; padding uses a
+  far-away point whose kernel with every real point is exactly 0, so it changes nothing.
+- A bordered factorization ``chol([[K + s_n^2 I, .], [r^T, .], [k^T, .]])`` carries
+  ``z = L^-1 r`` and ``v = L^-1 k`` in its last rows: ``mean = m + v.z``, ``var = s_f^2 - v.v``.
+- :meth:`LocalGP.predict` tiles the queries and shares the factorization of the samples common
+  to all queries of a tile (block Gaussian elimination; see ``LocalGP._tiled``).
+- :meth:`LocalGP.anticipated` (path scoring) memoizes per point the data-only posterior and,
+  from its second use, ``(K + s_n^2 I)^-1``, so fantasy points are a small block update.
 """
 
 from __future__ import annotations
@@ -108,6 +110,20 @@ def _sqdist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Retained data set
 # --------------------------------------------------------------------------------------------
+
+
+def _batch(
+    points: np.ndarray, depths: np.ndarray, times: np.ndarray | float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated float arrays (n, 2), (n,), (n,); a scalar time applies to the whole batch."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    dep = np.asarray(depths, dtype=float).reshape(-1)
+    tim = np.asarray(times, dtype=float)
+    tim = np.full(len(dep), float(tim)) if tim.ndim == 0 else tim.reshape(-1)
+    if not len(pts) == len(dep) == len(tim):
+        raise ValueError(f"batch lengths differ: {len(pts)} points, {len(dep)} depths, "
+                         f"{len(tim)} times")
+    return pts, dep, tim
 
 
 class SampleSet:
@@ -197,11 +213,7 @@ class SampleSet:
         in this batch. Non-finite points are never retained. Returns the indices (into the
         batch, ascending) of the retained soundings.
         """
-        pts = np.asarray(points, dtype=float).reshape(-1, 2)
-        dep = np.asarray(depths, dtype=float).reshape(-1)
-        tim = np.broadcast_to(np.asarray(times, dtype=float), dep.shape)
-        if len(pts) != len(dep):
-            raise ValueError("points and depths differ in length")
+        pts, dep, tim = _batch(points, depths, times)
         keep: list[int] = []
         grid = self._grid
         r2 = self._r2
@@ -233,7 +245,8 @@ class SampleSet:
                 keep.append(i)
                 grid.setdefault((ci, cj), []).append((pn, pe))
         idx = np.asarray(keep, dtype=np.intp)
-        self._append(pts[idx], dep[idx], tim[idx])
+        if keep:
+            self._append(pts[idx], dep[idx], tim[idx])
         return idx
 
     def extend_retained(self, points: np.ndarray, depths: np.ndarray, times: np.ndarray) -> None:
@@ -242,11 +255,7 @@ class SampleSet:
         points (n, 2) m, depths (n,) m, times (n,) s. They enter the retention index, so later
         :meth:`add` calls respect them.
         """
-        pts = np.asarray(points, dtype=float).reshape(-1, 2)
-        dep = np.asarray(depths, dtype=float).reshape(-1)
-        tim = np.broadcast_to(np.asarray(times, dtype=float), dep.shape)
-        if len(pts) != len(dep):
-            raise ValueError("points and depths differ in length")
+        pts, dep, tim = _batch(points, depths, times)
         inv = self._inv_cell
         grid = self._grid
         for pn, pe in pts.tolist():
@@ -373,8 +382,9 @@ class LocalGP:
     _BUCKET = 4
     # Cap on the elements of one stacked batch (memory bound: 8e6 float64 = 64 MB).
     _MAX_BATCH_ELEMS = 4_000_000
-    _TILE_BUCKET = (4, 4)  # (core, annulus) size rounding of the per-tile stage
+    _TILE_BUCKET = (4, 8)  # (core, annulus) size rounding of the per-tile stage
     _PREDICT_CHUNK = 40_000  # queries per tiled pass (memory bound)
+    _PAIRS_DENSE_MAX = 4_000_000  # brute-force (query, fantasy) distances up to this size
 
     def __init__(self, params: GPParams, prior: PriorLine, samples: SampleSet) -> None:
         if not (params.sigma_f > 0 and params.length_scale > 0 and params.sigma_n > 0):
@@ -392,7 +402,7 @@ class LocalGP:
         self._far = 1e9 + 1e6 * float(params.length_scale)
         self._resid = np.empty(0)
         self._resid_src: tuple[int, int] = (-1, -1)
-        self._tile = min(15.0, max(self._radius / 3.0, 1.0))
+        self._tile = max(0.375 * self._radius, 1.0)  # 15 m for a 40 m radius (measured best)
         self._cache: dict[bytes, list] = {}  # type: ignore[type-arg]
         self._cache_tag: tuple[int, int] = (-1, -1)
 
@@ -598,7 +608,7 @@ class LocalGP:
         de -= xs[:, 1, None]
         de *= de
         dn += de
-        mem = dn < R * R  # (P, tmax): is the sample in the neighbourhood of tile query j
+        mem = dn <= R * R  # (P, tmax): is the sample in the neighbourhood of tile query j
         nmem = mem.sum(axis=1)
         keep = nmem > 0
         gi, si, mem, nmem = gi[keep], si[keep], mem[keep], nmem[keep]
@@ -641,8 +651,8 @@ class LocalGP:
         s_base = c_base = r_base = 0
         for b, g in enumerate(groups):
             G = len(g)
-            NC = int(NCb[g[0]])
-            NA = int(NAb[g[0]])
+            NC = int(nc[g].max())
+            NA = int(na[g].max())
             TT = tmax
             sel = p_batch == b
             pg = t_slot[gi[sel]]
@@ -760,27 +770,19 @@ class LocalGP:
     def _data_pairs(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.samples.neighbour_pairs(q, self._radius)
 
-    def _fantasy_pairs(
-        self, q: np.ndarray, fantasy: np.ndarray, before: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(query, fantasy) index pairs with ``|q - f| <= local_radius`` (sorted by query,
-        then fantasy index); with ``before`` (Q,), only fantasy indices ``< before[i]``."""
+    def _fantasy_pairs(self, q: np.ndarray, fantasy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(query, fantasy) index pairs with ``|q - f| <= local_radius``, sorted by query then
+        fantasy index."""
         R = self._radius
         if len(fantasy) == 0 or len(q) == 0:
             e = np.empty(0, dtype=np.intp)
             return e, e.copy()
-        if len(q) * len(fantasy) <= 4_000_000:
-            ok = _sqdist(q, fantasy) <= R * R
-            if before is not None:
-                ok &= np.arange(len(fantasy))[None, :] < before[:, None]
-            qi, fj = np.nonzero(ok)
+        if len(q) * len(fantasy) <= self._PAIRS_DENSE_MAX:
+            qi, fj = np.nonzero(_sqdist(q, fantasy) <= R * R)
             return qi.astype(np.intp), fj.astype(np.intp)
         res = cKDTree(q).sparse_distance_matrix(cKDTree(fantasy), R, output_type="ndarray")
         qi = res["i"].astype(np.intp)
         fj = res["j"].astype(np.intp)
-        if before is not None:
-            keep = fj < before[qi]
-            qi, fj = qi[keep], fj[keep]
         order = np.argsort(qi * len(fantasy) + fj)
         return qi[order], fj[order]
 
@@ -792,17 +794,36 @@ class LocalGP:
         mean = prior and std = sigma_f. The std excludes the sounding noise.
         """
         q = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 2))
+        tile = self._tile_for(q)
         if len(q) <= self._PREDICT_CHUNK:
-            mean, var = self._tiled(q, self._tile)
+            mean, var = self._tiled(q, tile)
         else:  # bounded memory: spatially coherent chunks
-            cell = np.floor(q / self._tile)
+            cell = np.floor(q / tile)
             order = np.lexsort((cell[:, 1], cell[:, 0]))
             mean = np.empty(len(q))
             var = np.empty(len(q))
             for s in range(0, len(q), self._PREDICT_CHUNK):
                 idx = order[s : s + self._PREDICT_CHUNK]
-                mean[idx], var[idx] = self._tiled(q[idx], self._tile)
+                mean[idx], var[idx] = self._tiled(q[idx], tile)
         return mean, np.sqrt(np.maximum(var, 0.0))
+
+    def _tile_for(self, q: np.ndarray) -> float:
+        """Tile side for a query batch: the default, or for a regular grid of spacing d the
+        nearest multiple of d (tiles then hold equal numbers of queries)."""
+        t = self._tile
+        if len(q) < 64:
+            return t
+        spacing = []
+        for col in (q[:, 0], q[:, 1]):
+            u = np.unique(col)
+            if len(u) < 2 or len(u) > len(q) // 4:
+                return t
+            d = np.diff(u)
+            if d.max() - d.min() > 1e-6 * d.max():
+                return t
+            spacing.append(float(d.mean()))
+        d = max(spacing)
+        return d * max(1.0, round(t / d))
 
     def std_with_fantasy(self, points: np.ndarray, fantasy: np.ndarray) -> np.ndarray:
         """Posterior std (q,) of f at points (q, 2) when ``fantasy`` (f, 2) points are added

@@ -9,14 +9,13 @@ writes `summary.json`, `report.md`, the figures and `log.mcap` into the mission 
 from __future__ import annotations
 
 import json
-import math
 import queue
+import signal
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import zenoh
 
 from common import config as mcfg
@@ -27,6 +26,7 @@ from proto import messages as msg
 
 REPO = procs.REPO
 DEFAULT_CONFIG = REPO / "configs" / "claytor.toml"
+MAX_RESTARTS = 3
 
 
 def resolve_config(args: Any) -> dict[str, Any]:
@@ -140,7 +140,13 @@ def progress(f: Follower, steps: int, t0: float) -> str:
             f"vehicle t {vt:7.1f} s wall {time.monotonic() - t0:6.1f} s")
 
 
+def _terminate(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def run(args: Any) -> int:
+    # a SIGTERM to the mission stops every service it started (the finally below)
+    signal.signal(signal.SIGTERM, _terminate)
     cfg = resolve_config(args)
     terrain_path = ensure_terrain(cfg)
     steps = cfg["mission"]["steps"]
@@ -148,6 +154,8 @@ def run(args: Any) -> int:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = Path(args.out) if args.out else REPO / "runs" / f"{stamp}-{cfg['planner']['kind']}"
     out.mkdir(parents=True, exist_ok=True)
+    if not cfg["mapping"]["journal"]:
+        cfg["mapping"]["journal"] = str(out / "mapping.journal")
     cfg_path = out / "mission.toml"
     cfg_path.write_text(mcfg.dumps(cfg))
     router_port, sim_port = procs.free_port(), procs.free_port()
@@ -166,25 +174,38 @@ def run(args: Any) -> int:
             procs.start_stack(ps, cfg_path, router_port=router_port, sim_port=sim_port,
                               out_dir=out, live=live)
             print(f"all services up in {time.monotonic() - wall0:.1f} s", file=sys.stderr)
+            (out / "pids.json").write_text(json.dumps(ps.pids()))
             last_line = 0.0
+            tty = sys.stderr.isatty()
+            period = 0.5 if tty else 10.0     # a log file gets a line every 10 s
             while len(follower.bounds) < steps:
                 follower.drain(0.2)
-                if time.monotonic() - last_line > 0.5:
-                    sys.stderr.write(progress(follower, steps, wall0))
+                if time.monotonic() - last_line > period:
+                    line = progress(follower, steps, wall0)
+                    sys.stderr.write(line if tty else line.lstrip("\r") + "\n")
                     sys.stderr.flush()
                     last_line = time.monotonic()
-                dead = ps.dead()
-                if dead:
-                    raise RuntimeError(f"{dead[0].name} died (exit {dead[0].popen.returncode}):"
-                                       f"\n{dead[0].tail()}")
+                for d in ps.dead():
+                    # the supervisor: a crashed service is restarted and catches up
+                    if d.restarts >= MAX_RESTARTS:
+                        raise RuntimeError(f"{d.name} died {d.restarts + 1} times (exit "
+                                           f"{d.popen.returncode}):\n{d.tail()}")
+                    print(f"\nwarning: {d.name} died (exit {d.popen.returncode}); restarting",
+                          file=sys.stderr)
+                    ps.restart(d.name)
+                    live.wait(d.name, 60, ps)
+                    (out / "pids.json").write_text(json.dumps(ps.pids()))
                 if time.monotonic() - wall0 > timeout:
                     raise TimeoutError(f"mission not complete after {timeout:.0f} s")
-            sys.stderr.write(progress(follower, steps, wall0) + "\n")
+            sys.stderr.write(progress(follower, steps, wall0).lstrip("" if tty else "\r") + "\n")
             snap = snapshot(session, vehicle)
             follower.drain(0.5)
             ok = True
         except (RuntimeError, TimeoutError) as e:
             print(f"\nerror: {e}", file=sys.stderr)
+            snap = None
+        except KeyboardInterrupt:
+            print("\ninterrupted: stopping every service", file=sys.stderr)
             snap = None
         finally:
             exit_codes = {n: {"exit": c, "stop_s": round(dt, 3)}
@@ -198,6 +219,7 @@ def run(args: Any) -> int:
         return 1
     bad = {n: c for n, c in exit_codes.items() if c["exit"] != 0}
     summary = build_summary(cfg, follower, snap, terrain_path, mission_wall, exit_codes)
+    summary["restarts"] = {n: p.restarts for n, p in ps.procs.items() if p.restarts}
     write_outputs(out, cfg, summary, follower, snap, terrain_path)
     print(f"done in {mission_wall:.1f} s: final reward {summary['final_reward']:.3f}, "
           f"initial bound {summary['initial_bound']:.3f}, certified bound "
@@ -211,8 +233,3 @@ def run(args: Any) -> int:
     return 0
 
 
-def finite_or_none(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else float(x)
-
-
-__all__ = ["run", "np"]

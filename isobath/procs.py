@@ -15,7 +15,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
 import zenoh
 
@@ -46,6 +46,9 @@ class Proc:
     popen: subprocess.Popen[bytes]
     log_path: Path
     log_file: IO[bytes] | None = None
+    module: str = ""
+    args: list[str] = field(default_factory=list)
+    restarts: int = 0
 
     def alive(self) -> bool:
         return self.popen.poll() is None
@@ -77,9 +80,21 @@ class ProcessSet:
         p = subprocess.Popen([sys.executable, "-m", module, *args], stdout=f,
                              stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                              start_new_session=True, env=env, cwd=str(REPO))
-        proc = Proc(name, p, path, f)
+        old = self.procs.get(name)
+        proc = Proc(name, p, path, f, module, list(args),
+                    restarts=(old.restarts + 1) if old is not None else 0)
         self.procs[name] = proc
         return proc
+
+    def restart(self, name: str) -> Proc:
+        """Start a (dead) process again with the same module and arguments."""
+        old = self.procs[name]
+        if old.log_file:
+            old.log_file.close()
+        return self.start(name, old.module, old.args)
+
+    def pids(self) -> dict[str, int]:
+        return {n: p.popen.pid for n, p in self.procs.items()}
 
     def dead(self) -> list[Proc]:
         return [p for p in self.procs.values() if not p.alive()]
@@ -201,7 +216,3 @@ def start_stack(ps: ProcessSet, config: Path, *, router_port: int, sim_port: int
 def stop_order() -> list[str]:
     """Producers first, the logger and the router last (so everything is recorded)."""
     return ["planner", "gateway", "sim", "navigation", "mapping", "logger", "router"]
-
-
-def as_dict(x: Any) -> Any:
-    return x

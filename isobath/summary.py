@@ -118,6 +118,9 @@ def write_outputs(out: Path, cfg: dict[str, Any], summary: dict[str, Any], f: An
     from isobath.report import ReportData, write_report
 
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json))
+    np.savez(out / "samples.npz", points=np.asarray(snap.points), depths=np.asarray(snap.depths),
+             times=np.asarray(snap.times if snap.times is not None else []),
+             seqs=np.asarray(snap.seqs if snap.seqs is not None else []))
     grid = posterior_grid(cfg, snap.points, snap.depths, snap.times)
     terrain = Terrain.load(terrain_path)
     epochs = [f.epochs[k] for k in sorted(f.epochs)]

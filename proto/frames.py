@@ -7,6 +7,7 @@ of the same name (`proto.messages`), plus `type`.
 
 from __future__ import annotations
 
+import re
 import struct
 from typing import Any
 
@@ -19,15 +20,28 @@ HEARTBEAT_PERIOD_S = 0.5       # each side sends a heartbeat at least this often
 LINK_TIMEOUT_S = 3.0           # silence after which a side declares the link down
 HOLD_TIME_S = 60.0             # vehicle: keep the last heading this long, then loiter
 LOITER_RADIUS_M = 20.0
+DATA_ACK_EVERY = 32            # gateway: acknowledge at least every this many data frames
+DATA_ACK_PERIOD_S = 0.1        # ... and at least this often while data arrives
+RETAIN_MAX = 500_000           # vehicle: unacknowledged data frames kept (oldest dropped)
+LINK_SEQ_STRIDE = 1024         # link seq of planner segment p: p * STRIDE; contingency +1..
 HEADER = struct.Struct(">I")
 
 _f = Field
+#: link sequence number of a vehicle → gateway data frame (proto/LINK.md "Data delivery")
+_LSEQ = _f("lseq", "int", required=False, lo=1)
 
 
 @message
 class Hello(Message):
     """First frame each side sends. `last_seq`: (vehicle) the last segment seq it accepted,
-    (gateway) the last seq it has acknowledged; `clock`: the vehicle's clock mode."""
+    (gateway) the last seq it has acknowledged; `clock`: the vehicle's clock mode.
+
+    Data delivery (optional, both sides; proto/LINK.md): `boot` (vehicle) the id of its lseq
+    sequence space, (gateway) the vehicle boot its `lseq` refers to; `lseq` (vehicle) the
+    lowest lseq it still holds, i.e. the first it is about to (re)send; (gateway) the highest
+    contiguous lseq it has received of that boot. A gateway hello with `lseq` means the
+    gateway acknowledges data with `data_ack`; a vehicle hello with `boot` means the vehicle
+    understands `data_ack`."""
 
     NAME = "hello"
     FRAME_TYPE = "hello"
@@ -36,6 +50,7 @@ class Hello(Message):
         _f("protocol", "int", lo=1), _f("last_seq", "int", lo=0),
         _f("clock", "str", required=False, default="realtime"),
         _f("t", "float", required=False),
+        _f("boot", "int", required=False, lo=0), _f("lseq", "int", required=False, lo=0),
     )
 
 
@@ -50,14 +65,14 @@ class HeartbeatFrame(Message):
 class NavFrame(m.Nav):
     NAME = "nav"
     FRAME_TYPE = "nav"
-    FIELDS = m.Nav.FIELDS
+    FIELDS = m.Nav.FIELDS + (_LSEQ,)
 
 
 @message
 class DvlFrame(m.Dvl):
     NAME = "dvl"
     FRAME_TYPE = "dvl"
-    FIELDS = m.Dvl.FIELDS
+    FIELDS = m.Dvl.FIELDS + (_LSEQ,)
 
 
 @message
@@ -73,7 +88,7 @@ class SegmentAck(Message):
 
     NAME = "segment_ack"
     FRAME_TYPE = "segment_ack"
-    FIELDS = (_f("seq", "int", lo=1), _f("t", "float"))
+    FIELDS = (_f("seq", "int", lo=1), _f("t", "float"), _LSEQ)
 
 
 @message
@@ -83,7 +98,7 @@ class SegmentReached(Message):
     NAME = "segment_reached"
     FRAME_TYPE = "segment_reached"
     FIELDS = (_f("seq", "int", lo=1), _f("t", "float"), _f("north", "float"),
-              _f("east", "float"))
+              _f("east", "float"), _LSEQ)
 
 
 @message
@@ -94,7 +109,7 @@ class Hold(Message):
     NAME = "hold"
     FRAME_TYPE = "hold"
     FIELDS = (_f("t", "float"), _f("phase", "str", choices=("hold", "loiter")),
-              _f("reason", "str"))
+              _f("reason", "str"), _LSEQ)
 
 
 @message
@@ -104,13 +119,39 @@ class Error(Message):
     NAME = "error"
     FRAME_TYPE = "error"
     FIELDS = (_f("code", "str"), _f("message", "str"), _f("seq", "int", required=False),
+              _f("t", "float", required=False), _LSEQ)
+
+
+@message
+class DataAck(Message):
+    """Gateway → vehicle: every data frame with lseq ≤ `lseq` of vehicle boot `boot` has been
+    received and handed to the bus; the vehicle may forget them (proto/LINK.md)."""
+
+    NAME = "data_ack"
+    FRAME_TYPE = "data_ack"
+    FIELDS = (_f("lseq", "int", lo=0), _f("boot", "int", required=False, lo=0),
               _f("t", "float", required=False))
 
 
 FRAME_TYPES: dict[str, type[Message]] = {
     c.FRAME_TYPE: c for c in (Hello, HeartbeatFrame, NavFrame, DvlFrame, SegmentFrame,
-                             SegmentAck, SegmentReached, Hold, Error)  # type: ignore[misc]
+                             SegmentAck, SegmentReached, Hold, Error,
+                             DataAck)  # type: ignore[misc]
 }
+
+#: frames the vehicle numbers with `lseq` (acknowledged data; proto/LINK.md)
+DATA_FRAMES = frozenset({"nav", "dvl", "segment_ack", "segment_reached", "hold", "error"})
+
+
+def link_seq(planner_seq: int, index: int = 0) -> int:
+    """The link seq of planner segment `planner_seq` (index 0) or of the `index`-th
+    contingency step after it (1 ≤ index < LINK_SEQ_STRIDE)."""
+    return planner_seq * LINK_SEQ_STRIDE + index
+
+
+def split_link_seq(seq: int) -> tuple[int, int]:
+    """(planner seq, contingency index) of a link seq; index 0 is the planner's segment."""
+    return divmod(seq, LINK_SEQ_STRIDE)
 
 
 def encode_frame(msg: Message) -> bytes:
@@ -136,47 +177,62 @@ def decode_frame_body(body: bytes) -> Message:
 class FrameDecoder:
     """Incremental parser: feed bytes in any fragmentation, get frames and errors out.
 
-    A bad length (0 or above MAX_FRAME) or an undecodable body is reported as an error;
-    after a bad length the parser resynchronises by skipping one byte at a time until a
-    plausible header followed by a decodable frame is found. Memory is bounded by
-    MAX_FRAME + the header.
+    A bad length (0 or above MAX_FRAME), a body that does not start with a msgpack map
+    marker, or a body that does not decode or validate is reported as one error per run of
+    garbage; the parser then resynchronises: it moves one byte on and looks for the next
+    plausible header (a length within limits followed by a map marker), and a frame that
+    decodes ends the run. Memory is bounded by MAX_FRAME + the header + one `feed` chunk.
     """
 
     def __init__(self, max_frame: int = MAX_FRAME) -> None:
         self.max_frame = max_frame
         self._buf = bytearray()
         self.frames = 0
-        self.errors = 0
+        self.errors = 0          # runs of garbage (one error each)
+        self.skipped = 0         # bytes skipped while resynchronising
         self._resyncing = False
+        self._candidate = _header_pattern(max_frame)
 
-    def feed(self, data: bytes) -> list[Message | ProtoError]:
+    def feed(self, data: bytes | bytearray | memoryview) -> list[Message | ProtoError]:
         """Parse what is complete; return frames and errors in stream order."""
-        self._buf += data
-        out: list[Message | ProtoError] = []
         buf = self._buf
-        while len(buf) >= 4:
-            (n,) = HEADER.unpack_from(buf, 0)
-            plausible = 0 < n <= self.max_frame and (len(buf) < 5 or buf[4] in _MAP_MARKERS)
-            if not plausible:
-                self._bad(out, ProtoError(f"frame: bad header (length {n}, max {self.max_frame})"))
-                del buf[:1]
+        buf += data
+        out: list[Message | ProtoError] = []
+        pos, size, mx = 0, len(buf), self.max_frame
+        while size - pos >= 4:
+            n = int.from_bytes(buf[pos:pos + 4], "big")
+            if not (0 < n <= mx) or (size - pos > 4 and buf[pos + 4] not in _MAP_MARKERS):
+                if not self._resyncing:
+                    self._bad(out, ProtoError(f"frame: bad header (length {n}, max {mx})"))
+                pos = self._next_candidate(buf, pos + 1)
                 continue
-            if len(buf) < 4 + n:
+            if size - pos < 4 + n:
                 break
             try:
-                frame = decode_frame_body(bytes(buf[4:4 + n]))
+                frame = decode_frame_body(buf[pos + 4:pos + 4 + n])
             except ProtoError as e:
                 self._bad(out, e)
-                del buf[:1]
+                pos = self._next_candidate(buf, pos + 1)
                 continue
             self._resyncing = False
             self.frames += 1
             out.append(frame)
-            del buf[:4 + n]
+            pos += 4 + n
+        if pos:
+            del buf[:pos]
         return out
 
+    def _next_candidate(self, buf: bytearray, start: int) -> int:
+        """The first position ≥ start where a plausible header could begin (a length within
+        limits followed by a map marker), found at C speed; the last 4 bytes are kept when
+        nothing matches, as a header may begin there."""
+        m = self._candidate.search(buf, start)
+        i = m.start() if m is not None else max(start, len(buf) - 4)
+        self.skipped += i - start + 1
+        return i
+
     def _bad(self, out: list[Message | ProtoError], err: ProtoError) -> None:
-        # one error per run of garbage; the parser then resynchronises byte by byte
+        # one error per run of garbage; the parser then resynchronises
         if not self._resyncing:
             self.errors += 1
             out.append(err)
@@ -189,3 +245,14 @@ class FrameDecoder:
 
 # first byte of a msgpack map: fixmap, map16, map32
 _MAP_MARKERS = frozenset(range(0x80, 0x90)) | {0xDE, 0xDF}
+
+
+def _header_pattern(max_frame: int) -> re.Pattern[bytes]:
+    """A regex for 4 length bytes ≤ max_frame (big-endian) followed by a map marker."""
+    nbytes = max(1, (max_frame.bit_length() + 7) // 8)
+    if nbytes > 4:
+        raise ValueError(f"max_frame {max_frame} does not fit the 4-byte length")
+    top = max_frame >> (8 * (nbytes - 1))
+    pat = (b"\\x00" * (4 - nbytes) + b"[\\x00-" + b"\\x%02x" % top + b"]"
+           + b"[\\x00-\\xff]" * (nbytes - 1) + b"[\\x80-\\x8f\\xde\\xdf]")
+    return re.compile(pat)

@@ -34,6 +34,11 @@ def soundings(v: str = DEFAULT_VEHICLE) -> str:
     return f"{root(v)}/soundings"
 
 
+def soundings_history(v: str = DEFAULT_VEHICLE) -> str:
+    """Queryable of navigation: recent soundings batches, for a restarted mapping service."""
+    return f"{root(v)}/soundings/history"
+
+
 def map_samples(v: str = DEFAULT_VEHICLE) -> str:
     return f"{root(v)}/map/samples"
 
@@ -72,6 +77,16 @@ def plan_bound(v: str = DEFAULT_VEHICLE) -> str:
 
 def vehicle_event(v: str = DEFAULT_VEHICLE) -> str:
     return f"{root(v)}/vehicle/event"
+
+
+def vehicle_streams(v: str = DEFAULT_VEHICLE) -> str:
+    """`auv/V/*`: covers nav, dvl and soundings with one subscriber (kept in order)."""
+    return f"{root(v)}/*"
+
+
+def map_streams(v: str = DEFAULT_VEHICLE) -> str:
+    """`auv/V/map/*`: covers samples and watermark with one subscriber (kept in order)."""
+    return f"{root(v)}/map/*"
 
 
 def health(service: str, v: str = DEFAULT_VEHICLE) -> str:

@@ -53,7 +53,7 @@ class Soundings(Message):
     """auv/V/soundings — a batch of lake-bed points from one DVL ping (may be empty).
 
     points (n, 2) <f8 north/east, depths (n,) <f8, beams (n,) |u1 beam index 0..3.
-    `ping` is the ping the batch came from (-1 for a time-only batch that carries no
+    `ping` is the DVL ping the batch came from (-1 is reserved for a batch that carries no
     points and only advances the pipeline's clock).
     """
 
@@ -70,6 +70,28 @@ class Soundings(Message):
         if self.depths.shape[0] != n or self.beams.shape[0] != n:
             raise ProtoError(f"soundings: points, depths and beams lengths differ "
                              f"({n}, {self.depths.shape[0]}, {self.beams.shape[0]})")
+
+
+@message
+class HistoryRequest(Message):
+    """Query payload of auv/V/soundings/history: batches with vehicle time t > `after`."""
+
+    NAME = "history_request"
+    FIELDS = (_f("after", "float", allow_nan=False),)
+
+
+@message
+class History(Message):
+    """Reply of auv/V/soundings/history: the encoded Soundings payloads, in order, and
+    whether the ring still held everything after `after` (`complete`)."""
+
+    NAME = "history"
+    FIELDS = (_f("batches", "any"), _f("complete", "bool"))
+
+    def validate(self) -> None:
+        if not isinstance(self.batches, list) or not all(
+                isinstance(b, (bytes, bytearray)) for b in self.batches):
+            raise ProtoError("history.batches: expected a list of binary payloads")
 
 
 @message

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 from typing import Any
@@ -16,20 +17,26 @@ from sim.terrain import Terrain
 import numpy as np
 
 EPILOG = bus.help_epilog(
-    subscribes=["TCP: the gateway's frames (proto/LINK.md): hello, heartbeat, segment"],
+    subscribes=["TCP: the gateway's frames (proto/LINK.md): hello, heartbeat, segment, "
+                "data_ack"],
     publishes=["TCP: hello, heartbeat, nav and dvl at [sim] dvl_rate, segment_ack, "
-               "segment_reached, hold, error",
+               "segment_reached, hold, error (data frames numbered by lseq, kept until "
+               "data_ack)",
                "auv/V/health/sim (+ /heartbeat) on zenoh, for supervision only"],
     serves=["the vehicle link on --listen-tcp HOST:PORT (default 127.0.0.1:5760)"],
     config_keys=["[sim] terrain, clock, dvl_rate, janus_deg, azimuths_deg, max_range, seed, "
                  "range_noise, nav_drift, heading_noise_deg, attitude_deg, dropout_prob",
-                 "[vehicle] start, speed, depth", "[area] polygon (the vehicle's geofence)"],
+                 "[vehicle] start, speed, depth", "[area] polygon (the vehicle's geofence)",
+                 "heartbeat counters: pings (DVL pings produced), lseq, lseq_acked, retained, "
+                 "retained_dropped, frames_resent, connects, holds, link_drops"],
 )
 
 
 class SimNode:
     def __init__(self, cfg: dict[str, Any], listen: str, terrain_path: str | None,
-                 clock: str | None, dvl_fault: str | None) -> None:
+                 clock: str | None, dvl_fault: str | None,
+                 nav_jump: tuple[float, float, float] | None = None,
+                 link_drops: list[tuple[float, float]] | None = None) -> None:
         path = terrain_path or cfg["sim"]["terrain"]
         if not path:
             raise SystemExit("error: no terrain: give --terrain or [sim] terrain")
@@ -37,16 +44,23 @@ class SimNode:
         self.model = SimModel(cfg, self.terrain)
         if dvl_fault:
             self.model.set_dvl_fault(dvl_fault)
+        if nav_jump:
+            self.model.set_nav_jump(*nav_jump)
         host, _, port = listen.rpartition(":")
         self.server = SimVehicleServer(
             self.model, Area(np.asarray(cfg["area"]["polygon"], float)),
             vehicle=cfg["mission"]["vehicle"],
             clock_factor=clock_factor(clock or cfg["sim"]["clock"]),
-            dvl_rate=cfg["sim"]["dvl_rate"], host=host or "127.0.0.1", port=int(port))
+            dvl_rate=cfg["sim"]["dvl_rate"], host=host or "127.0.0.1", port=int(port),
+            link_drops=link_drops)
 
     @property
     def counters(self) -> dict[str, int]:
-        return dict(self.server.counters)
+        """Event counters plus gauges: `pings` (DVL pings produced, ids 0..pings-1), `lseq`
+        (last data frame numbered), `lseq_acked`, `retained` (unacknowledged frames)."""
+        c = dict(self.server.counters)
+        c.update(self.server.gauges())
+        return c
 
     @property
     def vehicle_time(self) -> float:
@@ -72,9 +86,34 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clock", help="lockstep | realtime | xFACTOR (overrides [sim] clock)")
     p.add_argument("--dvl-fault", choices=("off", "stuck", "garbage", "delayed"),
                    help="start with a DVL fault (for tests)")
+    p.add_argument("--nav-jump", type=_nav_jump, metavar="T:DN,DE",
+                   help="fault: from vehicle time T s the reported position jumps by DN, DE m")
+    p.add_argument("--link-drop", type=_link_drop, action="append", metavar="T:S",
+                   help="fault: at vehicle time T s reset the link (what its socket held is "
+                        "lost) and refuse connections for S wall seconds (repeatable)")
     args = p.parse_args(argv)
     return bus.serve("sim", args, lambda cfg: SimNode(cfg, args.listen_tcp, args.terrain,
-                                                      args.clock, args.dvl_fault))
+                                                      args.clock, args.dvl_fault,
+                                                      args.nav_jump, args.link_drop))
+
+
+def _nav_jump(text: str) -> tuple[float, float, float]:
+    try:
+        t, _, rest = text.partition(":")
+        dn, de = rest.split(",")
+        return float(t), float(dn), float(de)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected T:DN,DE, got {text!r}") from None
+
+
+def _link_drop(text: str) -> tuple[float, float]:
+    try:
+        t, s = text.split(":")
+        if float(s) < 0:
+            raise ValueError
+        return float(t), float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected T:SECONDS, got {text!r}") from None
 
 
 if __name__ == "__main__":

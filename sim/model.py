@@ -26,7 +26,12 @@ def sim_params(cfg: dict[str, Any]) -> SimParams:
 
 
 class SimModel:
-    """Pure: time advances only through `step(dt)`."""
+    """Pure: time advances only through `step(dt)`.
+
+    `step` keeps every nav solution and DVL ping of the period in order (`outputs()`), so
+    none is lost when a period holds two sensor ticks. Fault switches for tests: a DVL fault
+    (`set_dvl_fault`) and a navigation jump (`set_nav_jump`: from vehicle time `at`, the
+    reported position is offset by (north, east) metres, as after a bad position fix)."""
 
     def __init__(self, cfg: dict[str, Any], terrain: Terrain) -> None:
         self.params = sim_params(cfg)
@@ -36,8 +41,10 @@ class SimModel:
         self.core.vehicle.set_speed(0.0)
         self._nav: NavSolution | None = None
         self._ping: DvlPing | None = None
+        self._outputs: list[NavSolution | DvlPing] = []
         self.janus = float(self.params.janus_deg)
         self.azimuths = tuple(float(a) for a in self.params.azimuths_deg)
+        self._jump: tuple[float, float, float] | None = None
 
     @property
     def t(self) -> float:
@@ -55,30 +62,57 @@ class SimModel:
         self.core.vehicle.loiter(radius=radius)
 
     def step(self, dt: float) -> list[str]:
-        """Advance one period; the nav and ping at its end are kept for nav()/ping()."""
+        """Advance one period; its navs and pings are kept for outputs() (and the last of
+        each for nav()/ping())."""
         events: list[str] = []
         self._ping = None
+        self._outputs = []
         for item in self.core.advance(dt):
             if isinstance(item, NavSolution):
                 self._nav = item
+                self._outputs.append(item)
             elif isinstance(item, DvlPing):
                 self._ping = item
+                self._outputs.append(item)
             else:
                 events.append(item.name)
         return events
 
-    def nav(self) -> dict[str, float]:
-        if self._nav is None:
-            self._nav = self.core.nav.report(self.core.state, self.core.rng_nav)
-        return self._nav.as_dict()
+    def outputs(self) -> list[tuple[str, dict[str, Any]]]:
+        """("nav" | "dvl", frame fields) of the last period, in time order."""
+        return [("nav", self._nav_dict(x)) if isinstance(x, NavSolution)
+                else ("dvl", self._ping_dict(x)) for x in self._outputs]
 
-    def ping(self) -> dict[str, Any] | None:
-        p = self._ping
-        if p is None:
-            return None
+    def _nav_dict(self, nav: NavSolution) -> dict[str, float]:
+        d = nav.as_dict()
+        j = self._jump
+        if j is not None and d["t"] >= j[0]:
+            d["north"] += j[1]
+            d["east"] += j[2]
+        return d
+
+    def _ping_dict(self, p: DvlPing) -> dict[str, Any]:
         return {"t": p.t, "ping": int(p.ping), "ranges": np.asarray(p.ranges, np.float64),
                 "valid": np.asarray(p.valid, np.uint8), "janus_deg": self.janus,
                 "azimuths_deg": self.azimuths}
 
+    def nav(self) -> dict[str, float]:
+        if self._nav is None:
+            self._nav = self.core.nav.report(self.core.state, self.core.rng_nav)
+        return self._nav_dict(self._nav)
+
+    def ping(self) -> dict[str, Any] | None:
+        p = self._ping
+        return None if p is None else self._ping_dict(p)
+
+    @property
+    def pings(self) -> int:
+        """DVL pings produced so far (ping ids are 0 .. pings-1)."""
+        return int(self.core.ping_count)
+
     def set_dvl_fault(self, fault: str | None) -> None:
         self.core.dvl.set_fault(fault)
+
+    def set_nav_jump(self, at: float, north: float, east: float) -> None:
+        """From vehicle time `at` on, report the position offset by (north, east) m."""
+        self._jump = (float(at), float(north), float(east))

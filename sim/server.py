@@ -8,8 +8,17 @@ and the physics loop that advances the vehicle clock:
 - realtime / xFACTOR: vehicle time follows the wall clock (times FACTOR). With no segment
   to drive the vehicle holds its heading, then loiters; it does the same when the gateway
   has been silent for LINK_TIMEOUT_S.
-Frames that cannot be sent while the link is down stay in the outbox (bounded) and go out
-after the gateway reconnects.
+Data delivery (proto/LINK.md "Data delivery"): every data frame (nav, dvl, segment_ack,
+segment_reached, hold, error) gets the next link sequence number `lseq` and is kept until
+the gateway acknowledges it with `data_ack`, not merely until it was written into a socket
+(a socket that dies loses what it held). Kept frames are two ordered queues: `unsent` and
+`inflight` (written on the current connection, not yet acknowledged); on a new connection
+the in-flight frames go back to the front of `unsent` and are re-sent. Both together are
+bounded by RETAIN_MAX (the oldest is dropped and counted in `retained_dropped`).
+
+Fault switches for tests: `link_drops` [(vehicle time, seconds)]: at that vehicle time the
+connection is reset (what the socket held is lost) and new connections are refused for that
+many wall seconds; the DVL fault and the nav jump live in the model.
 """
 
 from __future__ import annotations
@@ -17,7 +26,9 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import os
 import socket
+import struct
 import threading
 import time
 from typing import Any
@@ -30,15 +41,18 @@ from proto.schema import Message
 
 log = logging.getLogger("isobath.sim")
 
-OUTBOX_MAX = 500_000
-LOCKSTEP_OUTBOX_HIGH = 400
+RETAIN_MAX = fr.RETAIN_MAX
+LOCKSTEP_UNSENT_HIGH = 400      # lockstep: pause the clock while more frames wait to be written
+LOCKSTEP_UNACKED_HIGH = 1000    # ... or while more are unacknowledged (the gateway's pace)
+WRITE_BATCH = 256 * 1024
 
 
 class SimVehicleServer:
     """Owns the model; `run_physics` is the clock. Thread-safe through one lock."""
 
     def __init__(self, model: Any, area: Area, *, vehicle: str, clock_factor: float | None,
-                 dvl_rate: float, host: str, port: int) -> None:
+                 dvl_rate: float, host: str, port: int,
+                 link_drops: list[tuple[float, float]] | None = None) -> None:
         self.model = model
         self.area = area
         self.vehicle = vehicle
@@ -47,7 +61,14 @@ class SimVehicleServer:
         self.host, self.port = host, port
         self.counters: collections.Counter[str] = collections.Counter()
         self._lock = threading.Condition()
-        self._outbox: collections.deque[bytes] = collections.deque()
+        # the id of this run's lseq space: a restarted vehicle starts a new one
+        self.boot = int.from_bytes(os.urandom(4), "big") & 0x7FFFFFFF
+        self._prio: collections.deque[bytes] = collections.deque()   # hello, heartbeats
+        self._unsent: collections.deque[tuple[int, bytes]] = collections.deque()
+        self._inflight: collections.deque[tuple[int, bytes]] = collections.deque()
+        self._next_lseq = 1
+        self._acked = 0
+        self._acks: bool | None = None   # the gateway acknowledges data (from its hello)
         self._queue: collections.deque[fr.SegmentFrame] = collections.deque()
         self._active: fr.SegmentFrame | None = None
         self._last_accepted = 0
@@ -56,13 +77,26 @@ class SimVehicleServer:
         self._closing = threading.Event()
         self._threads: list[threading.Thread] = []
         self._silent_since: float | None = None
+        self._silence_reported = False
         self._hold_phase: str | None = None
         self._hold_started_t = 0.0
+        self._link_drops = sorted(link_drops or [])
+        self._refuse_until = 0.0
         self.listen_sock: socket.socket | None = None
 
     @property
     def vehicle_time(self) -> float:
         return float(self.model.t)
+
+    @property
+    def retained(self) -> int:
+        """Data frames held until acknowledged."""
+        return len(self._unsent) + len(self._inflight)
+
+    def gauges(self) -> dict[str, int]:
+        with self._lock:
+            return {"lseq": self._next_lseq - 1, "lseq_acked": self._acked,
+                    "retained": self.retained, "pings": int(getattr(self.model, "pings", 0))}
 
     # -- lifecycle ----------------------------------------------------------------------
     def start(self) -> None:
@@ -78,7 +112,7 @@ class SimVehicleServer:
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
-        log.info("vehicle link listening on %s:%d", self.host, self.port)
+        log.info("vehicle link listening on %s:%d (boot %d)", self.host, self.port, self.boot)
 
     def close(self) -> None:
         self._closing.set()
@@ -97,11 +131,28 @@ class SimVehicleServer:
 
     # -- link -------------------------------------------------------------------------------
     def _push(self, frame: Message) -> None:
-        """Append a frame to the ordered outbox (caller holds the lock)."""
-        if len(self._outbox) >= OUTBOX_MAX:
-            self._outbox.popleft()
-            self.counters["outbox_dropped"] += 1
-        self._outbox.append(fr.encode_frame(frame))
+        """Queue a frame (caller holds the lock). Data frames get the next lseq and are kept
+        until acknowledged; others (heartbeats) go out on the current connection only."""
+        if frame.FRAME_TYPE in fr.DATA_FRAMES:
+            frame.lseq = self._next_lseq  # type: ignore[attr-defined]
+            self._next_lseq += 1
+            if self.retained >= RETAIN_MAX:
+                (self._inflight or self._unsent).popleft()
+                self.counters["retained_dropped"] += 1
+            self._unsent.append((frame.lseq, fr.encode_frame(frame)))  # type: ignore[attr-defined]
+        else:
+            self._prio.append(fr.encode_frame(frame))
+        self._lock.notify_all()
+
+    def _ack(self, lseq: int) -> None:
+        """The gateway holds every data frame up to `lseq` (caller holds the lock)."""
+        lseq = min(lseq, self._next_lseq - 1)
+        if lseq <= self._acked:
+            return
+        self._acked = lseq
+        for q in (self._inflight, self._unsent):
+            while q and q[0][0] <= lseq:
+                q.popleft()
         self._lock.notify_all()
 
     def _accept_loop(self) -> None:
@@ -111,6 +162,10 @@ class SimVehicleServer:
                 conn, addr = self.listen_sock.accept()
             except (TimeoutError, OSError):
                 continue
+            if time.monotonic() < self._refuse_until:
+                self.counters["connects_refused"] += 1
+                conn.close()
+                continue
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             with self._lock:
                 old = self._conn
@@ -118,11 +173,19 @@ class SimVehicleServer:
                 self._last_rx = time.monotonic()
                 self._silent_since = None
                 self.counters["connects"] += 1
+                # what was written on the old connection and not acknowledged goes again
+                if self._inflight:
+                    self.counters["frames_resent"] += len(self._inflight)
+                    self._unsent.extendleft(reversed(self._inflight))
+                    self._inflight.clear()
+                self._acks = None      # until this gateway's hello says
+                first = self._unsent[0][0] if self._unsent else self._next_lseq
                 hello = fr.Hello(role="vehicle", vehicle=self.vehicle,
                                  protocol=fr.PROTOCOL_VERSION, last_seq=self._last_accepted,
                                  clock="lockstep" if self.factor is None else f"x{self.factor}",
-                                 t=self.model.t)
-                self._outbox.appendleft(fr.encode_frame(hello))
+                                 t=self.model.t, boot=self.boot, lseq=first)
+                self._prio.clear()
+                self._prio.append(fr.encode_frame(hello))
                 self._lock.notify_all()
             if old is not None:
                 try:
@@ -144,9 +207,13 @@ class SimVehicleServer:
                 break
             if not data:
                 break
-            for item in decoder.feed(data):
-                with self._lock:
-                    self._last_rx = time.monotonic()
+            items = decoder.feed(data)
+            with self._lock:
+                if self._conn is not conn:
+                    break
+                self._last_rx = time.monotonic()
+                self._silence_reported = False
+                for item in items:
                     self._on_frame(item)
         with self._lock:
             if self._conn is conn:
@@ -157,31 +224,53 @@ class SimVehicleServer:
     def _writer(self) -> None:
         while not self._closing.is_set():
             with self._lock:
-                while not self._closing.is_set() and (not self._outbox or self._conn is None):
+                while not self._closing.is_set() and (
+                        self._conn is None or not (self._prio or self._unsent)):
                     self._lock.wait(0.2)
                 if self._closing.is_set():
                     return
                 conn = self._conn
-                batch = []
-                size = 0
-                while self._outbox and size < 256 * 1024:
-                    b = self._outbox.popleft()
-                    batch.append(b)
-                    size += len(b)
+                batch = list(self._prio)
+                self._prio.clear()
+                size = sum(len(b) for b in batch)
+                while self._unsent and size < WRITE_BATCH:
+                    item = self._unsent.popleft()
+                    self._inflight.append(item)
+                    batch.append(item[1])
+                    size += len(item[1])
                 self._lock.notify_all()
-            data = b"".join(batch)
             try:
                 assert conn is not None
                 conn.settimeout(5.0)
-                conn.sendall(data)
+                conn.sendall(b"".join(batch))
             except OSError:
-                # put the batch back in order: nothing is lost, it goes out after reconnect
+                # nothing is lost: the in-flight frames go again on the next connection
                 with self._lock:
-                    self._outbox.extendleft(reversed(batch))
                     if self._conn is conn:
                         self._conn = None
                         self._silent_since = time.monotonic()
                 time.sleep(0.05)
+                continue
+            with self._lock:
+                if self._acks is False:   # a gateway that does not acknowledge data
+                    self._inflight.clear()
+
+    def _drop_link(self, refuse_s: float) -> None:
+        """Fault switch: reset the connection (its socket buffers are lost) and refuse new
+        ones for `refuse_s` wall seconds (caller holds the lock)."""
+        conn = self._conn
+        self._conn = None
+        self._silent_since = time.monotonic()
+        self._refuse_until = time.monotonic() + refuse_s
+        self.counters["link_drops"] += 1
+        log.warning("fault: dropping the link for %.1f s at vehicle time %.1f", refuse_s,
+                    self.model.t)
+        if conn is not None:
+            try:
+                conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                conn.close()
+            except OSError:
+                pass
 
     def _on_frame(self, item: Any) -> None:
         if isinstance(item, Exception):
@@ -190,10 +279,18 @@ class SimVehicleServer:
             return
         if isinstance(item, fr.SegmentFrame):
             self._on_segment(item)
+        elif isinstance(item, fr.DataAck):
+            if item.boot is None or item.boot == self.boot:
+                self._ack(item.lseq)
         elif isinstance(item, fr.Hello):
             if item.protocol != fr.PROTOCOL_VERSION:
                 self._push(fr.Error(code="protocol", message=f"protocol {item.protocol} "
                                     f"not supported", t=self.model.t))
+            self._acks = item.lseq is not None
+            if item.lseq is not None and item.boot == self.boot:
+                self._ack(item.lseq)
+            if not self._acks:
+                self._inflight.clear()
         elif isinstance(item, fr.HeartbeatFrame):
             self._push(fr.HeartbeatFrame(count=item.count, t=self.model.t))
         # other frame types from the gateway are ignored
@@ -235,26 +332,46 @@ class SimVehicleServer:
             with self._lock:
                 if self.factor is None:
                     if not self._lockstep_ready():
+                        self._report_silence()
                         self._lock.wait(0.05)
                         continue
                 else:
                     self._realtime_supervise()
                 self._advance()
+                if self._link_drops and self.model.t >= self._link_drops[0][0]:
+                    self._drop_link(self._link_drops.pop(0)[1])
             if self.factor is not None:
                 target = wall0 + (self.model.t - t0) / self.factor
                 delay = target - time.monotonic()
                 if delay > 0:
                     self._closing.wait(delay)
 
+    def _silent(self) -> bool:
+        return self._conn is None or time.monotonic() - self._last_rx > fr.LINK_TIMEOUT_S
+
     def _lockstep_ready(self) -> bool:
-        """Lockstep: advance only with a segment to drive, a gateway and a drained link."""
-        if self._conn is None or len(self._outbox) > LOCKSTEP_OUTBOX_HIGH:
+        """Lockstep: advance only with a segment to drive, a gateway that is heard and a
+        drained link (written and, with a gateway that acknowledges, acknowledged)."""
+        if self._silent() or len(self._unsent) > LOCKSTEP_UNSENT_HIGH:
+            return False
+        if self._acks is not False and self.retained > LOCKSTEP_UNACKED_HIGH:
             return False
         if self._active is None:
             if not self._queue:
                 return False
             self._start_next()
         return True
+
+    def _report_silence(self) -> None:
+        """Lockstep: the clock stops while the gateway is silent; say so once (a `hold`
+        frame, delivered when the link is back)."""
+        if (self._silence_reported or not self.counters["connects"] or not self._silent()
+                or self._closing.is_set()):
+            return
+        self._silence_reported = True
+        self.counters["holds"] += 1
+        self._push(fr.Hold(t=self.model.t, phase="hold",
+                           reason="gateway silent: lockstep clock stopped"))
 
     def _start_next(self) -> None:
         seg = self._queue.popleft()
@@ -264,8 +381,7 @@ class SimVehicleServer:
             self._hold_phase = None
 
     def _realtime_supervise(self) -> None:
-        now = time.monotonic()
-        silent = self._conn is None or now - self._last_rx > fr.LINK_TIMEOUT_S
+        silent = self._silent()
         if self._active is None and self._queue and not silent:
             self._start_next()
         if self._active is None:
@@ -275,6 +391,7 @@ class SimVehicleServer:
                 self._hold_phase = "hold"
                 self._hold_started_t = self.model.t
                 self.model.hold()
+                self.counters["holds"] += 1
                 self._push(fr.Hold(t=self.model.t, phase="hold",
                                    reason="gateway silent" if silent else "no segment"))
             elif (self._hold_phase == "hold"
@@ -286,11 +403,13 @@ class SimVehicleServer:
     def _advance(self) -> None:
         """One DVL period: physics, nav, ping, and arrival (caller holds the lock)."""
         events = self.model.step(self.dt)
+        for kind, fields in self.model.outputs():
+            if kind == "nav":
+                self._push(fr.NavFrame(**fields))
+            else:
+                self.counters["dvl_pings"] += 1
+                self._push(fr.DvlFrame(**fields))
         nav = self.model.nav()
-        self._push(fr.NavFrame(**nav))
-        ping = self.model.ping()
-        if ping is not None:
-            self._push(fr.DvlFrame(**ping))
         if "reached" in events and self._active is not None:
             seg = self._active
             self._active = None

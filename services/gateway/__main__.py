@@ -6,15 +6,18 @@ import os
 import sys
 
 from common import bus
-from services.gateway.node import GatewayNode
+from services.gateway.node import CONTINGENCY_AFTER_S, CONTINGENCY_LEAD_S, GatewayNode
 
 EPILOG = bus.help_epilog(
-    subscribes=["auv/V/plan/segment  (Segment; sent to the vehicle, acknowledged, never twice)"],
-    publishes=["auv/V/nav  (Nav, BLOCK)", "auv/V/dvl  (Dvl, BLOCK)",
-               "auv/V/vehicle/event  (VehicleEvent: link, segment accepted/reached/rejected, "
-               "hold, mission_complete)", "auv/V/health/gateway (+ /heartbeat)"],
+    subscribes=["auv/V/plan/segment  (Segment; sent to the vehicle, acknowledged, never twice, "
+                "never stale)",
+                "auv/V/plan/epoch  (Epoch; its path and terminal are the contingency)"],
+    publishes=["auv/V/nav  (Nav, BLOCK)", "auv/V/dvl  (Dvl, BLOCK; each ping once)",
+               "auv/V/vehicle/event  (VehicleEvent: link_up/down, segment accepted/reached/"
+               "rejected with the planner's seq and step, contingency, hold, loiter, "
+               "mission_complete)", "auv/V/health/gateway (+ /heartbeat)"],
     serves=["TCP client of the vehicle link (proto/LINK.md) at --vehicle HOST:PORT"],
-    config_keys=["[mission] vehicle"],
+    config_keys=["[mission] vehicle", "[sim] clock (until the vehicle's hello says)"],
 )
 
 
@@ -23,10 +26,19 @@ def main(argv: list[str] | None = None) -> int:
     bus.add_common_args(p)
     p.add_argument("--vehicle", default=os.environ.get("ISOBATH_VEHICLE_LINK", "127.0.0.1:5760"),
                    help="HOST:PORT of the vehicle computer's link (default 127.0.0.1:5760)")
+    p.add_argument("--no-contingency", action="store_true",
+                   help="never send contingency segments (the vehicle holds instead)")
+    p.add_argument("--contingency-lead", type=float, default=CONTINGENCY_LEAD_S, metavar="S",
+                   help="realtime/xFACTOR: send the contingency S vehicle seconds before the "
+                        f"end of the last segment (default {CONTINGENCY_LEAD_S})")
+    p.add_argument("--contingency-after", type=float, default=CONTINGENCY_AFTER_S, metavar="S",
+                   help="lockstep: send the contingency after S wall seconds at the end of "
+                        f"the last segment (default {CONTINGENCY_AFTER_S})")
     args = p.parse_args(argv)
     host, _, port = args.vehicle.rpartition(":")
-    return bus.serve("gateway", args, lambda cfg: GatewayNode(cfg, host or "127.0.0.1",
-                                                              int(port)))
+    return bus.serve("gateway", args, lambda cfg: GatewayNode(
+        cfg, host or "127.0.0.1", int(port), contingency=not args.no_contingency,
+        contingency_lead_s=args.contingency_lead, contingency_after_s=args.contingency_after))
 
 
 if __name__ == "__main__":

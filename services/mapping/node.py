@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 from typing import Any
 
@@ -15,9 +16,12 @@ from common.gp import GPParams, PriorLine
 from proto import keys
 from proto import messages as msg
 from proto.schema import ProtoError
-from services.mapping.core import MappingCore
+from services.mapping.core import MappingCore, Sample
+from services.mapping.journal import Journal
 
 log = logging.getLogger("isobath.mapping")
+GAP_WAIT_S = 0.3
+HISTORY_RETRY_S = 1.0
 
 
 def make_core(cfg: dict[str, Any]) -> MappingCore:
@@ -31,7 +35,7 @@ def make_core(cfg: dict[str, Any]) -> MappingCore:
 
 
 class MappingNode:
-    def __init__(self, cfg: dict[str, Any]) -> None:
+    def __init__(self, cfg: dict[str, Any], journal: str | None = None) -> None:
         self.cfg = cfg
         self.vehicle = cfg["mission"]["vehicle"]
         self.level = cfg["mission"]["level"]
@@ -42,6 +46,26 @@ class MappingNode:
         self._grid_seq = -1
         self.soundings_in = 0
         self.vehicle_time: float | None = None
+        self.last_batch_t = -math.inf       # the last soundings batch processed
+        self.last_ping: int | None = None   # its DVL ping id
+        self._early: dict[int, msg.Soundings] = {}   # batches that arrived ahead of a gap
+        self._gap_since: float | None = None
+        self._history_asked: float | None = None
+        self._catching_up = False
+        self.journal: Journal | None = None
+        path = journal or cfg["mapping"]["journal"]
+        if path:
+            self.journal = Journal(path)
+            j = self.journal.loaded
+            if j.samples:
+                self.core.restore([Sample(int(q), t, n, e, d) for q, t, n, e, d in j.samples])
+            self.last_batch_t = j.last_t
+            self.last_ping = j.last_ping if j.records else None
+            self.soundings_in = j.soundings
+            if math.isfinite(j.last_t):
+                self.vehicle_time = j.last_t
+            log.info("journal %s: %d samples, last batch t=%.2f, %d torn bytes cut",
+                     path, len(j.samples), j.last_t, j.truncated_bytes)
 
     @property
     def counters(self) -> dict[str, int]:
@@ -60,13 +84,86 @@ class MappingNode:
         rt.subscribe(keys.soundings(v), self.on_soundings)
         rt.queryable(keys.map_predict(v), self.on_predict)
         rt.queryable(keys.map_snapshot(v), self.on_snapshot)
+        if math.isfinite(self.last_batch_t):   # restarted: catch up before going live
+            self._catching_up = True
+            self._catch_up()
+
+    def _catch_up(self) -> None:
+        """Ask navigation for the batches after the last one processed (non-blocking; the
+        answer comes back through the inbox). Used after a restart and to fill gaps."""
+        if not math.isfinite(self.last_batch_t):
+            return
+        now = time.monotonic()
+        if self._history_asked is not None and now - self._history_asked < HISTORY_RETRY_S:
+            return
+        self._history_asked = now
+        req = msg.HistoryRequest(after=self.last_batch_t).encode()
+
+        def on_reply(r: zenoh.Reply) -> None:
+            if r.ok is not None:
+                self.rt.call_soon(self._on_history, r.ok.payload.to_bytes())
+        self.rt.session.get(keys.soundings_history(self.vehicle), on_reply, payload=req,
+                            timeout=HISTORY_RETRY_S)
+
+    def _on_history(self, payload: bytes) -> None:
+        self._history_asked = None
+        h = self.rt.decode(msg.History, payload, "history")
+        if h is None:
+            return
+        if not h.complete:
+            self.rt.counters["history_incomplete"] += 1
+            log.error("navigation's history no longer reaches t=%.2f: soundings were lost",
+                      self.last_batch_t)
+        n = 0
+        for b in h.batches:
+            hs = self.rt.decode(msg.Soundings, b, "history")
+            if hs is not None:
+                n += 1
+                self._offer(hs, authoritative=True)
+        # whatever arrived live meanwhile follows the history
+        for p in sorted(self._early):
+            self._offer(self._early.pop(p), authoritative=True)
+        self._gap_since = None
+        self._catching_up = False
+        self.rt.counters["history_batches"] += n
+        log.info("caught up %d batches from navigation's history", n)
 
     def on_soundings(self, key: str, payload: bytes) -> None:
+        """Batches are processed in DVL-ping order, exactly once: duplicates are dropped, a
+        batch that arrives ahead of a gap waits while the gap is filled from navigation's
+        history (the bus does not promise order across paths, e.g. after a restart)."""
         s = self.rt.decode(msg.Soundings, payload, key)
         if s is None:
             return
+        self._offer(s)
+
+    def _offer(self, s: msg.Soundings, authoritative: bool = False) -> None:
+        if self.last_ping is not None and (s.ping <= self.last_ping or s.t <= self.last_batch_t):
+            self.rt.counters["batches_duplicate"] += 1
+            return
+        if not authoritative and self._catching_up:
+            self._early[s.ping] = s          # live batches wait for the history answer
+            return
+        if self.last_ping is None or s.ping == self.last_ping + 1 or authoritative:
+            self._process(s)
+            while self.last_ping is not None and self.last_ping + 1 in self._early:
+                self._process(self._early.pop(self.last_ping + 1))
+            if not self._early:
+                self._gap_since = None
+            return
+        self._early[s.ping] = s
+        if self._gap_since is None:
+            self._gap_since = time.monotonic()
+            self.rt.counters["gaps"] += 1
+
+    def _process(self, s: msg.Soundings) -> None:
+        self.last_batch_t = s.t
+        self.last_ping = s.ping
         self.soundings_in += len(s.depths)
         retained = self.core.ingest(s.t, s.points, s.depths) if len(s.depths) else []
+        if self.journal is not None:   # write-ahead: durable before it is published
+            self.journal.append(s.t, s.ping, [(x.seq, x.t, x.north, x.east, x.depth)
+                                             for x in retained], len(s.depths))
         for smp in retained:
             self.pub_samples.put(msg.Sample(seq=smp.seq, t=smp.t, north=smp.north,
                                             east=smp.east, depth=smp.depth).encode())
@@ -105,6 +202,11 @@ class MappingNode:
 
     def tick(self) -> None:
         now = time.monotonic()
+        if self._catching_up or (self._gap_since is not None
+                                 and now - self._gap_since > GAP_WAIT_S):
+            # a restart, or a gap that did not fill by itself: navigation's history is
+            # authoritative (asked again every HISTORY_RETRY_S until it answers)
+            self._catch_up()
         if now - self._grid_last < self.grid_period or self._grid_seq == self.core.last_seq:
             return
         self._grid_last = now
@@ -118,4 +220,5 @@ class MappingNode:
                                          lines=[np.asarray(x, float) for x in lines]).encode())
 
     def close(self) -> None:
-        pass
+        if self.journal is not None:
+            self.journal.close()

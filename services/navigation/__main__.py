@@ -11,7 +11,7 @@ EPILOG = bus.help_epilog(
     subscribes=["auv/V/nav  (Nav)", "auv/V/dvl  (Dvl)"],
     publishes=["auv/V/soundings  (Soundings, one batch per DVL ping; BLOCK)",
                "auv/V/health/navigation (+ /heartbeat with QC rejection counters)"],
-    serves=[],
+    serves=["auv/V/soundings/history  {after: t} → {batches: [Soundings payloads], complete}"],
     config_keys=["[sim] janus_deg, azimuths_deg, max_range (the DVL's geometry and range)"],
 )
 

@@ -24,7 +24,8 @@ import numpy as np
 from common.area import Area
 from common.gp import GPParams, LocalGP, PriorLine, SampleSet
 from common.objective import ambiguity, path_reward
-from services.planner.core import Budget, State, make_planner
+from services.planner import fastobjective
+from services.planner.core import Budget, State, fastgeom, make_planner
 
 
 def hne(s: Any) -> tuple[float, float, float]:
@@ -35,15 +36,23 @@ def hne(s: Any) -> tuple[float, float, float]:
 
 
 class GPObjective:
-    """The planner's objective over the GP: J of a path, earlier points fantasized."""
+    """The planner's objective over the GP: J of a path, earlier points fantasized.
 
-    def __init__(self, gp: LocalGP, level: float, beta: float) -> None:
+    By default computed by `fastobjective.FastGPObjective` (a compiled kernel, equal to
+    `common.objective.path_reward` up to rounding) on the samples of construction time
+    (the epoch's data); `fast=False`, or without numba, calls `path_reward` itself."""
+
+    def __init__(self, gp: LocalGP, level: float, beta: float, fast: bool = True) -> None:
         self.gp, self.level, self.beta = gp, level, beta
+        self._fast = fastobjective.FastGPObjective(gp, level, beta) \
+            if fast and fastobjective.AVAILABLE else None
 
     def path_value(self, points: np.ndarray, prefix: np.ndarray | None = None) -> float:
         pts = np.asarray(points, float).reshape(-1, 2)
         if len(pts) == 0:
             return 0.0
+        if self._fast is not None:
+            return self._fast.path_value(pts, prefix)
         return float(path_reward(self.gp, pts, self.level, self.beta, prefix=prefix))
 
 
@@ -81,6 +90,8 @@ class RecedingHorizon:
             actions_deg=list(pl["actions_deg"]), budget=int(pl["budget"]),
             exploration=float(pl["exploration"]))
         self.deadline_s = float(pl["deadline_s"])
+        fastgeom.warm_up()              # compile / load the kernels before the first epoch
+        fastobjective.warm_up()
         n, e, hdeg = cfg["vehicle"]["start"]
         self.states: list[tuple[float, float, float]] = [(math.radians(hdeg), n, e)]
         self.prev: Any = None

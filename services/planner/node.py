@@ -23,6 +23,9 @@ from services.planner.engine import RecedingHorizon, prefix_set
 
 log = logging.getLogger("isobath.planner")
 RESEND_S = 2.0
+# lockstep: if the watermark has not reached an arrival this long (wall) after it, the DVL
+# stream is gone (a fault); plan anyway on what is there, counted, so the vehicle goes on
+WATERMARK_STALL_S = 15.0
 
 
 class PlannerNode:
@@ -39,6 +42,7 @@ class PlannerNode:
         self.last_seq = 0
         self.watermark_t = -math.inf
         self.arrivals: dict[int, float] = {}
+        self._arrival_wall: dict[int, float] = {}
         self.accepted: set[int] = set()
         self.final = False
         self.gateway_alive = False
@@ -57,8 +61,9 @@ class PlannerNode:
         self.pub_segment = rt.publisher(keys.plan_segment(v))
         self.pub_epoch = rt.publisher(keys.plan_epoch(v))
         self.pub_bound = rt.publisher(keys.plan_bound(v))
-        rt.subscribe(keys.map_samples(v), self.on_sample)
-        rt.subscribe(keys.map_watermark(v), self.on_watermark)
+        # one subscriber: samples always precede the watermark that counts them
+        rt.subscribe_ordered(keys.map_streams(v), {keys.map_samples(v): self.on_sample,
+                                                   keys.map_watermark(v): self.on_watermark})
         rt.subscribe(keys.vehicle_event(v), self.on_event)
         rt.liveliness_subscribe(keys.health("gateway", v), self.on_gateway_alive)
         self._resync()
@@ -112,6 +117,10 @@ class PlannerNode:
         self.watermark_t = max(self.watermark_t, w.t)
         self.vehicle_time = self.watermark_t
         if w.seq > self.last_seq:
+            # samples precede their watermark on the same publisher session: a watermark
+            # ahead of the replica means samples were lost (e.g. mapping restarted)
+            self._count("watermark_ahead")
+            self._resync()
             self._wanted_seq = w.seq
         self._progress()
 
@@ -126,6 +135,7 @@ class PlannerNode:
         seg = self.segments.get(e.seq) if e.seq is not None else None
         if e.kind == "segment_reached" and seg is not None:
             self.arrivals[seg.step] = e.t
+            self._arrival_wall[seg.step] = time.monotonic()
         elif e.kind == "segment_accepted" and seg is not None:
             self.accepted.add(seg.step)
         elif e.kind == "mission_complete":
@@ -143,8 +153,16 @@ class PlannerNode:
             return True
         if self.lockstep:
             a = self.arrivals.get(k - 1)
-            return a is not None and self.watermark_t >= a and self.last_seq >= getattr(
-                self, "_wanted_seq", 0)
+            if a is None:
+                return False
+            if self.watermark_t >= a and self.last_seq >= getattr(self, "_wanted_seq", 0):
+                return True
+            if time.monotonic() - self._arrival_wall[k - 1] > WATERMARK_STALL_S:
+                self._count("watermark_stalls")
+                log.error("watermark stuck at %.2f < arrival %.2f: planning step %d anyway",
+                          self.watermark_t, a, k)
+                return True
+            return False
         return (k - 1) in self.accepted
 
     def _progress(self) -> None:

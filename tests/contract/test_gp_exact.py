@@ -178,3 +178,35 @@ def test_fantasy_none_or_far_is_plain_std(data) -> None:
                                atol=TOL, rtol=0)
     far = np.array([[5000.0, 5000.0], [-4000.0, 0.0]])
     np.testing.assert_allclose(gp.std_with_fantasy(queries, far), std, atol=TOL, rtol=0)
+
+
+@pytest.mark.parametrize("spacing", [2.5, 5.0, 10.0, 7.0])
+def test_regular_grids_equal_exact(data, spacing: float) -> None:
+    """Regular grids take the tiled path with tiles aligned to the grid spacing."""
+    ss, gp, _ = data
+    n = np.arange(60.0, 60.0 + 24 * spacing, spacing)
+    e = np.arange(30.0, 30.0 + 20 * spacing, spacing)
+    q = np.stack(np.meshgrid(n, e, indexing="ij"), -1).reshape(-1, 2)
+    mean, std = gp.predict(q)
+    for i in range(0, len(q), 3):
+        S = _neighbourhood(ss, q[i], PARAMS.local_radius)
+        m_ref, s_ref = _exact_numpy(ss.points[S], ss.depths[S], q[i])
+        assert mean[i] == pytest.approx(m_ref, abs=TOL)
+        assert std[i] == pytest.approx(s_ref, abs=TOL)
+
+
+def test_large_batches_are_chunked(data, monkeypatch) -> None:
+    ss, gp, queries = data
+    mean, std = gp.predict(queries)
+    monkeypatch.setattr(LocalGP, "_PREDICT_CHUNK", 37)
+    m2, s2 = gp.predict(queries)
+    np.testing.assert_allclose(m2, mean, atol=TOL, rtol=0)
+    np.testing.assert_allclose(s2, std, atol=TOL, rtol=0)
+
+
+def test_fantasy_pair_search_paths_agree(data, monkeypatch) -> None:
+    _, gp, queries = data
+    fantasy = np.random.default_rng(2).uniform(0, 300, (40, 2))
+    dense = gp.std_with_fantasy(queries, fantasy)
+    monkeypatch.setattr(LocalGP, "_PAIRS_DENSE_MAX", 0)  # KD-tree pair search
+    np.testing.assert_allclose(gp.std_with_fantasy(queries, fantasy), dense, atol=TOL, rtol=0)

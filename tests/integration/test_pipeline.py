@@ -80,7 +80,7 @@ def test_ranges_become_soundings_samples_and_predictions(stack_factory):
             got[s.ping] = s
         return len(got) == 40
     get_until(sound_q, collect, timeout=20)
-    for i, (t, n, e, h, ranges) in enumerate(pings, start=1):
+    for i, (_t, n, e, h, ranges) in enumerate(pings, start=1):
         pts, deps = soundings_from_ranges(n, e, 2.0, h, 0.01, -0.02, ranges, 30.0,
                                           (45.0, 135.0, 225.0, 315.0))
         b = got[i].beams

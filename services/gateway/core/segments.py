@@ -1,71 +1,288 @@
 """The gateway's segment bookkeeping (pure): what to send to the vehicle, and when.
 
-Rules (DESIGN §6, proto/LINK.md):
-- sequence numbers strictly increase; a segment whose seq is not above the last one taken
-  is refused (a replay or a duplicate);
+Rules (DESIGN §6, proto/LINK.md "Segments" and "Contingency"):
+- planner segments are taken in strictly increasing planner `seq`; a segment whose seq is
+  not above the last one taken is refused (a replay or a duplicate);
+- on the link every segment has a *link seq*: planner segment p is `p * STRIDE`, the i-th
+  contingency step after it is `p * STRIDE + i` (1 ≤ i < STRIDE). Link seqs strictly
+  increase in the order segments are meant to be driven, a later planner segment is always
+  above every contingency step before it, and the mapping is the same in every gateway
+  process (a restarted gateway re-sends planner segment p with the same link seq, so the
+  vehicle recognises it and never drives it twice);
 - a segment is never sent stale: not after its `valid_until` vehicle time;
-- a segment is sent until acknowledged (again after a reconnect), and never again once
-  acknowledged.
+- a segment is sent until acknowledged (once per connection, again after a reconnect), and
+  never again once acknowledged (or once the vehicle's hello says it holds it);
+- contingency: when the vehicle is at (or, outside lockstep, about to reach) the end of
+  its last segment and nothing newer is pending, the next step of the last plan received
+  (its `Epoch`: the short path's remainder, then the terminal lawnmower) is sent as a
+  segment with `contingency: true`. A planner segment that arrives later for a step the
+  contingency has already sent is superseded (not sent: the vehicle has driven that step);
+  one for a later step is sent as usual.
 """
 
 from __future__ import annotations
 
+import bisect
+import math
 from dataclasses import dataclass, field
 
-from proto.messages import Segment
+import numpy as np
+
+from proto.frames import LINK_SEQ_STRIDE
+from proto.messages import Epoch, Segment
+
+#: contingency segments are valid for this multiple of their driving time, plus a margin
+VALID_FACTOR = 3.0
+VALID_MARGIN_S = 60.0
+#: the first state of a plan's path must be within this of its segment's end (m)
+PLAN_MATCH_M = 1.0
+
+
+@dataclass
+class LinkSegment:
+    """One segment as it exists on the link."""
+
+    link_seq: int
+    seg: Segment                    # the frame's content: seq = link_seq
+    planner_seq: int | None         # None for a contingency step
+    index: int = 0                  # 0: the planner's segment; i ≥ 1: contingency step i
+    acked: bool = False
+    reached: bool = False
+    status: str = "pending"         # pending | acked | rejected | stale | superseded | held
+
+    @property
+    def step(self) -> int:
+        return int(self.seg.step)
+
+    @property
+    def contingency(self) -> bool:
+        return self.planner_seq is None
+
+
+def _renumber(seg: Segment, link_seq: int, contingency: bool | None = None) -> Segment:
+    kw = {f.name: getattr(seg, f.name) for f in Segment.FIELDS}
+    kw["seq"] = link_seq
+    if contingency is not None:
+        kw["contingency"] = contingency
+    return Segment(**kw)
 
 
 @dataclass
 class SegmentBook:
-    last_taken: int = 0                 # highest seq accepted from the planner
-    last_acked: int = 0                 # highest seq the vehicle acknowledged
-    pending: dict[int, Segment] = field(default_factory=dict)   # taken, not yet acked
-    by_seq: dict[int, Segment] = field(default_factory=dict)    # every segment taken
+    stride: int = LINK_SEQ_STRIDE
+    max_epochs: int = 32
+    last_taken: int = 0                 # highest planner seq taken
+    last_acked: int = 0                 # highest link seq the vehicle holds
+    pending: dict[int, LinkSegment] = field(default_factory=dict)    # to send / unacked
+    by_link: dict[int, LinkSegment] = field(default_factory=dict)
+    by_planner: dict[int, LinkSegment] = field(default_factory=dict)
+    epochs: dict[int, Epoch] = field(default_factory=dict)            # by planner seq
     counters: dict[str, int] = field(default_factory=dict)
+    cont_step: int | None = None        # last step sent as contingency since a planner seg
+    _sent: set[int] = field(default_factory=set)      # sent on the current connection
+    _open: list[int] = field(default_factory=list)    # acked, not reached (sorted)
+    _failed: set[int] = field(default_factory=set)    # contingency link seqs that failed
 
-    def _count(self, k: str) -> None:
-        self.counters[k] = self.counters.get(k, 0) + 1
+    def _count(self, k: str, n: int = 1) -> None:
+        self.counters[k] = self.counters.get(k, 0) + n
 
-    def take(self, seg: Segment) -> bool:
-        """A segment from the planner. False (counted) if its seq does not increase."""
+    # -- from the planner -------------------------------------------------------------
+    def take(self, seg: Segment) -> tuple[str, LinkSegment | None]:
+        """A segment from the planner. Returns (outcome, its link segment):
+        "queued" (to be sent), "duplicate" (seq not above the last taken; the link segment
+        of that seq if known), "held" (the vehicle already holds it or a later one: a
+        gateway restart), "superseded" (the contingency has already sent its step)."""
         if seg.seq <= self.last_taken:
             self._count("segment_not_increasing")
-            return False
+            return "duplicate", self.by_planner.get(seg.seq)
         self.last_taken = seg.seq
-        self.pending[seg.seq] = seg
-        self.by_seq[seg.seq] = seg
-        return True
+        link = seg.seq * self.stride
+        ls = LinkSegment(link, _renumber(seg, link, False), seg.seq)
+        self.by_link[link] = ls
+        self.by_planner[seg.seq] = ls
+        if link <= self.last_acked:
+            ls.acked, ls.status = True, "held"
+            self._count("segment_held")
+            return "held", ls
+        if self.cont_step is not None and seg.step <= self.cont_step:
+            ls.status = "superseded"
+            self._count("segment_superseded")
+            return "superseded", ls
+        self.cont_step = None
+        self.pending[link] = ls
+        return "queued", ls
 
-    def to_send(self, vehicle_t: float) -> list[Segment]:
-        """Pending segments still valid at vehicle time `vehicle_t`, in seq order; stale
-        ones are dropped (counted) and never sent."""
-        out = []
-        for seq in sorted(self.pending):
-            seg = self.pending[seq]
-            if seg.valid_until < vehicle_t:
+    def epoch(self, ep: Epoch) -> None:
+        """The plan of one epoch: its path and terminal are the contingency after segment
+        `ep.segment`."""
+        self.epochs[ep.segment] = ep
+        while len(self.epochs) > self.max_epochs:
+            del self.epochs[min(self.epochs)]
+
+    # -- to the vehicle -----------------------------------------------------------------
+    def link_up(self) -> None:
+        """A new connection: everything unacknowledged is sent again."""
+        self._sent.clear()
+
+    def to_send(self, vehicle_t: float) -> tuple[list[LinkSegment], list[LinkSegment]]:
+        """(segments to send now, in link order; segments that went stale and were
+        dropped, never to be sent). Each segment is sent once per connection."""
+        out, stale = [], []
+        for link in sorted(self.pending):
+            ls = self.pending[link]
+            if ls.seg.valid_until < vehicle_t:
                 self._count("segment_stale")
-                del self.pending[seq]
+                ls.status = "stale"
+                del self.pending[link]
+                stale.append(ls)
+                if ls.contingency:
+                    self._failed.add(link)
                 continue
-            out.append(seg)
-        return out
+            if link not in self._sent:
+                out.append(ls)
+        return out, stale
 
-    def acked(self, seq: int) -> bool:
-        """The vehicle acknowledged `seq`. Acks of older segments acknowledge those too."""
-        if seq not in self.by_seq:
+    def mark_sent(self, link: int) -> None:
+        self._sent.add(link)
+        self._count("segments_sent")
+
+    # -- from the vehicle -----------------------------------------------------------------
+    def _hold(self, ls: LinkSegment, status: str) -> None:
+        if not ls.acked:
+            ls.acked = True
+            bisect.insort(self._open, ls.link_seq)
+        ls.status = status
+
+    def acked(self, link: int) -> tuple[LinkSegment | None, bool]:
+        """The vehicle accepted `link`. Returns (its segment or None if unknown, whether
+        this is the first acknowledgement). Pending segments below it can no longer be
+        accepted (the vehicle only takes increasing seqs) and are dropped."""
+        self.last_acked = max(self.last_acked, link)
+        ls = self.by_link.get(link)
+        for s in [s for s in self.pending if s < link]:
+            self._count("segment_skipped")
+            self.pending.pop(s).status = "skipped"
+        if ls is None:
             self._count("ack_unknown")
+            return None, False
+        self.pending.pop(link, None)
+        first = not ls.acked
+        self._hold(ls, "acked")
+        return ls, first
+
+    def vehicle_hello(self, last_seq: int) -> list[LinkSegment]:
+        """After (re)connecting: the vehicle already holds everything up to `last_seq`.
+        Returns the pending segments this acknowledges."""
+        self.last_acked = max(self.last_acked, last_seq)
+        held = []
+        for s in sorted(s for s in self.pending if s <= last_seq):
+            ls = self.pending.pop(s)
+            self._hold(ls, "held")
+            held.append(ls)
+        return held
+
+    def rejected(self, link: int) -> LinkSegment | None:
+        ls = self.by_link.get(link)
+        self.pending.pop(link, None)
+        if ls is not None:
+            ls.status = "rejected"
+            if ls.contingency:
+                self._failed.add(link)
+        return ls
+
+    def reached(self, link: int) -> LinkSegment | None:
+        """The vehicle reached the end of `link` (and so of every segment before it)."""
+        i = bisect.bisect_right(self._open, link)
+        for s in self._open[:i]:
+            self.by_link[s].reached = True
+        del self._open[:i]
+        ls = self.by_link.get(link)
+        if ls is not None:
+            ls.reached = True
+        return ls
+
+    def active(self) -> LinkSegment | None:
+        """The segment the vehicle is driving: the first accepted one not yet reached."""
+        return self.by_link[self._open[0]] if self._open else None
+
+    def origin(self, link: int) -> tuple[int | None, int | None]:
+        """(planner seq or None for a contingency step, step or None) of a link seq, also
+        for one this gateway never sent (after a restart)."""
+        ls = self.by_link.get(link)
+        if ls is not None:
+            return ls.planner_seq, ls.step
+        p, i = divmod(link, self.stride)
+        return (p if i == 0 and p > 0 else None), None
+
+    # -- contingency --------------------------------------------------------------------
+    def last(self) -> LinkSegment | None:
+        """The last segment the vehicle holds (the end of what it will drive)."""
+        return self.by_link.get(self.last_acked)
+
+    def contingency_due(self, pos: tuple[float, float] | None, lead_s: float) -> bool:
+        """True when nothing is pending and the vehicle has reached the end of its last
+        segment, or (lead_s > 0) is within lead_s seconds of it on that segment."""
+        if self.pending:
             return False
-        self.last_acked = max(self.last_acked, seq)
-        for s in [s for s in self.pending if s <= seq]:
-            del self.pending[s]
-        return True
+        last = self.last()
+        if last is None or last.seg.final:
+            return False
+        if last.reached:
+            return True
+        if lead_s <= 0 or pos is None or self.active() is not last:
+            return False
+        a, b = np.asarray(last.seg.start, float), np.asarray(last.seg.end, float)
+        d = b - a
+        length = float(np.hypot(*d))
+        if length <= 0:
+            return True
+        remaining = float(np.dot(b - np.asarray(pos, float), d / length))
+        return remaining <= lead_s * float(last.seg.speed)
 
-    def vehicle_hello(self, last_seq: int) -> None:
-        """After (re)connecting: the vehicle already holds everything up to `last_seq`."""
-        if last_seq > 0:
-            self.acked(last_seq) if last_seq in self.by_seq else None
-            self.last_acked = max(self.last_acked, last_seq)
-            for s in [s for s in self.pending if s <= last_seq]:
-                del self.pending[s]
-
-    def rejected(self, seq: int) -> None:
-        self.pending.pop(seq, None)
+    def next_contingency(self, vehicle_t: float) -> LinkSegment | None:
+        """The next step of the last plan after the last segment, queued to be sent; None
+        when there is none (no plan for it, the plan is exhausted, the mission is over, or
+        that step already failed)."""
+        last = self.last()
+        if last is None or last.seg.final:
+            return None
+        p, i = divmod(last.link_seq, self.stride)
+        i += 1
+        link = p * self.stride + i
+        if i >= self.stride or link in self._failed or link in self.by_link:
+            return None
+        ep = self.epochs.get(p)
+        if ep is None:
+            self._count("contingency_no_plan")
+            return None
+        parts = [np.asarray(ep.path, float).reshape(-1, 3)]
+        if ep.terminal is not None:
+            parts.append(np.asarray(ep.terminal, float).reshape(-1, 3))
+        states = np.vstack(parts)
+        if len(states) <= i:
+            self._count("contingency_exhausted")
+            return None
+        base = self.by_planner.get(p)
+        if base is not None and math.dist(states[0][1:], base.seg.end) > PLAN_MATCH_M:
+            self._count("contingency_plan_mismatch")
+            return None
+        step = int(ep.step) + i
+        steps = int(ep.mission_steps or 0)
+        if steps and step >= steps:
+            return None
+        start, end = states[i - 1][1:], states[i][1:]
+        length = float(math.dist(start, end))
+        speed = float(last.seg.speed)
+        seg = Segment(seq=link, step=step, t=float(vehicle_t),
+                      start=(float(start[0]), float(start[1])),
+                      end=(float(end[0]), float(end[1])), heading=float(states[i][0]),
+                      speed=speed, depth=float(last.seg.depth),
+                      valid_until=float(vehicle_t) + VALID_FACTOR * length / speed
+                      + VALID_MARGIN_S,
+                      final=bool(steps and step == steps - 1), contingency=True)
+        ls = LinkSegment(link, seg, None, i)
+        self.by_link[link] = ls
+        self.pending[link] = ls
+        self.cont_step = step if self.cont_step is None else max(self.cont_step, step)
+        self._count("contingency_segments")
+        return ls

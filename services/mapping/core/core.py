@@ -96,16 +96,15 @@ class MappingCore:
         n = len(pts)
         c = self.counters
         c["received"] += n
+        # (comparisons and maximum with NaN/inf raise no floating-point warnings)
         finite = np.isfinite(pts).all(axis=1) & np.isfinite(dep)
-        c["rejected_nonfinite"] += int(n - finite.sum())
-        with np.errstate(invalid="ignore"):
-            depth_ok = finite & (dep > 0.0) & (dep <= MAX_DEPTH)
-        c["rejected_depth"] += int(finite.sum() - depth_ok.sum())
+        depth_ok = finite & (dep > 0.0) & (dep <= MAX_DEPTH)
         outside = np.maximum(np.maximum(self.lo - pts, pts - self.hi), 0.0)
-        with np.errstate(invalid="ignore"):
-            near = np.hypot(outside[:, 0], outside[:, 1]) <= self.margin
-        ok = depth_ok & near
-        c["rejected_outside"] += int(depth_ok.sum() - ok.sum())
+        ok = depth_ok & (np.hypot(outside[:, 0], outside[:, 1]) <= self.margin)
+        n_fin, n_dep, n_ok = int(finite.sum()), int(depth_ok.sum()), int(ok.sum())
+        c["rejected_nonfinite"] += n - n_fin
+        c["rejected_depth"] += n_fin - n_dep
+        c["rejected_outside"] += n_dep - n_ok
         cand = np.nonzero(ok)[0]
         if len(cand):
             kept = cand[self.samples.add(pts[cand], dep[cand], np.full(len(cand), tt))]

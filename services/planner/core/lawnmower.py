@@ -43,7 +43,10 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
+
 from common.area import Area
+from services.planner.core import fastgeom
 from services.planner.core.dynamics import State, step
 
 LANE = 0
@@ -151,21 +154,77 @@ def _ordered(c: _Ctrl, st: State, move: _Moves) -> list[tuple[int, _Ctrl]]:
     return out
 
 
+_TURNS: dict[tuple[float, ...], tuple[float, float, float]] = {}
+
+
+def _turns(actions: tuple[float, ...]) -> tuple[float, float, float]:
+    got = _TURNS.get(actions)
+    if got is None:
+        got = _TURNS[actions] = turn_actions(actions)
+    return got
+
+
+def _fast(state: State, n_steps: int, area: Area, actions: Sequence[float], step_len: float,
+          side: int, memo: list[np.ndarray], max_expansions: int | None = None
+          ) -> np.ndarray | None:
+    """The lawnmower by the compiled kernels (rule, then the search at a dead end):
+    (m, 3) [heading, north, east], or None when the kernels are unavailable. `state` must
+    be inside the area; `memo` holds the dead-end memo shared by a pair (created here)."""
+    if not fastgeom.AVAILABLE or not abs(state[0]) <= 2.0 * math.pi:
+        return None
+    a0, ap, am = _turns(tuple(actions))
+    arr = fastgeom.area_arrays(area)
+    cap = arr.lane_cap(step_len)
+    out = np.empty((n_steps, 3))
+    got = fastgeom.rule_lawnmower(arr.edges, arr.bb, arr.verts, arr.tol, state[0], state[1],
+                                  state[2], n_steps, side, a0, ap, am, float(step_len), cap,
+                                  out)
+    if got == n_steps:
+        return out
+    if not memo:
+        off = cap + 1
+        memo.append(np.full((2 * off + 1, 2 * off + 1, 4), _INF, dtype=np.int64))
+    limit = max_expansions if max_expansions is not None else 50 * n_steps + 1000
+    try:
+        got = fastgeom.search_lawnmower(arr.edges, arr.bb, arr.verts, arr.tol, state[0],
+                                        state[1], state[2], n_steps, side, a0, ap, am,
+                                        float(step_len), cap, limit, memo[0], cap + 1, out)
+    except IndexError:     # cannot happen inside a bounded area; keep the reference then
+        return None
+    return out[:got]
+
+
 def lawnmower(state: State, n_steps: int, area: Area, actions: Sequence[float],
               step_len: float, side: int, *, _moves: _Moves | None = None,
               _fail: dict[tuple[int, int, int], int] | None = None,
-              max_expansions: int | None = None) -> list[State]:
+              max_expansions: int | None = None, fast: bool = True) -> list[State]:
     """One lawnmower from `state` (excluded) for `n_steps` steps, stepping towards `side`.
 
     side: STARBOARD (+1, first turn +90°) or PORT (−1). Returns the states after `state`,
     exactly `n_steps` of them unless no feasible continuation exists (see module doc).
+    `fast`: follow the rule with the compiled kernel first (same result; `fast=False` runs
+    the reference code only).
     """
     if side not in (STARBOARD, PORT):
         raise ValueError(f"side: expected +1 or -1, got {side!r}")
-    move = _moves if _moves is not None else _Moves(area, actions, step_len)
     state = State(float(state[0]), float(state[1]), float(state[2]))
     if n_steps <= 0 or not area.contains(state.point):
         return []
+    if fast:
+        got = _fast(state, n_steps, area, actions, step_len, side, [], max_expansions)
+        if got is not None:
+            return [State(*row) for row in got.tolist()]
+    return _search(state, n_steps, area, actions, step_len, side, _moves, _fail,
+                   max_expansions)
+
+
+def _search(state: State, n_steps: int, area: Area, actions: Sequence[float],
+            step_len: float, side: int, _moves: _Moves | None,
+            _fail: dict[tuple[int, int, int], int] | None,
+            max_expansions: int | None) -> list[State]:
+    """The reference: the rule step by step, then (at a dead end) the backtracking search.
+    `state` is inside the area and n_steps > 0."""
+    move = _moves if _moves is not None else _Moves(area, actions, step_len)
     fail = {} if _fail is None else _fail
     cap = max_expansions if max_expansions is not None else 50 * n_steps + 1000
 
@@ -231,13 +290,38 @@ def lawnmower(state: State, n_steps: int, area: Area, actions: Sequence[float],
 
 
 def lawnmower_pair(state: State, n_steps: int, area: Area, actions: Sequence[float],
-                   step_len: float) -> list[list[State]]:
+                   step_len: float, fast: bool = True) -> list[list[State]]:
     """The pair [starboard, port] of lawnmowers from `state` for `n_steps` steps each.
 
     Each path excludes `state` and has exactly `n_steps` states, or fewer when no feasible
     0/±90° continuation of that length exists (the longest prefix found; module doc).
     """
+    if fast:
+        return [[State(*row) for row in p.tolist()]
+                for p in lawnmower_pair_arrays(state, n_steps, area, actions, step_len)]
     move = _Moves(area, actions, step_len)
     fail: dict[tuple[int, int, int], int] = {}     # shared: same lattice for both sides
-    return [lawnmower(state, n_steps, area, actions, step_len, s, _moves=move, _fail=fail)
-            for s in (STARBOARD, PORT)]
+    return [lawnmower(state, n_steps, area, actions, step_len, s, _moves=move, _fail=fail,
+                      fast=False) for s in (STARBOARD, PORT)]
+
+
+def lawnmower_pair_arrays(state: State, n_steps: int, area: Area, actions: Sequence[float],
+                          step_len: float) -> list[np.ndarray]:
+    """`lawnmower_pair` as arrays (m, 3) [heading, north, east], by the compiled kernels
+    (the dead-end memo shared by the two sides, as in the reference)."""
+    state = State(float(state[0]), float(state[1]), float(state[2]))
+    if n_steps <= 0 or not area._contains1(state[1], state[2]):   # = area.contains
+        return [np.zeros((0, 3)), np.zeros((0, 3))]
+    move: _Moves | None = None
+    fail: dict[tuple[int, int, int], int] = {}
+    memo: list[np.ndarray] = []
+    out = []
+    for s in (STARBOARD, PORT):
+        got = _fast(state, n_steps, area, actions, step_len, s, memo)
+        if got is None:
+            if move is None:
+                move = _Moves(area, actions, step_len)
+            path = _search(state, n_steps, area, actions, step_len, s, move, fail, None)
+            got = np.array(path, dtype=float).reshape(-1, 3)
+        out.append(got)
+    return out

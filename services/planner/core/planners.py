@@ -56,8 +56,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.area import Area
+from services.planner.core import fastgeom
 from services.planner.core.dynamics import State, as_state, path_points, step, wrap_heading
-from services.planner.core.lawnmower import lawnmower_pair, turn_actions
+from services.planner.core.lawnmower import lawnmower_pair_arrays, turn_actions
 
 NEG_INF = float("-inf")
 
@@ -170,9 +171,35 @@ class _BoundedCache(OrderedDict):
             self.popitem(last=False)
 
 
+class _Path:
+    """A lawnmower path: `arr` (m, 3) [heading, north, east], its points `pts` (m, 2) and
+    (made on first use) its `states`."""
+
+    __slots__ = ("arr", "pts", "_states")
+
+    def __init__(self, arr: NDArray[np.float64]) -> None:
+        self.arr = arr
+        self.pts = np.ascontiguousarray(arr[:, 1:3])
+        self._states: list[State] | None = None
+
+    def __len__(self) -> int:
+        return len(self.arr)
+
+    @property
+    def states(self) -> list[State]:
+        if self._states is None:
+            self._states = [State(*row) for row in self.arr.tolist()]
+        return self._states
+
+
+def _as_states(t: Any) -> list[State]:
+    return list(t.states) if isinstance(t, _Path) else list(t)
+
+
 class _Geometry:
     """Objective-independent caches for one area: feasible moves per state and
-    lawnmower pairs per (state, steps). Kept across epochs by the planner."""
+    lawnmower pairs per (state, steps). Kept across epochs by the planner. Moves and
+    lawnmowers run the compiled kernels of `fastgeom` when available (same results)."""
 
     def __init__(self, area: Area, cfg: PlannerConfig) -> None:
         self.area = area
@@ -180,25 +207,37 @@ class _Geometry:
         self.step_len = cfg.step
         self._moves: _BoundedCache = _BoundedCache(20_000)
         self._pairs: _BoundedCache = _BoundedCache(1024)
+        self._fast = fastgeom.AVAILABLE and max(abs(a) for a in self.actions) <= math.pi
+        if self._fast:
+            self._arr = fastgeom.area_arrays(area)
+            self._act = np.array(self.actions, dtype=float)
+            self._buf = np.empty((len(self.actions), 4))
 
     def moves(self, s: State) -> list[tuple[int, State]]:
         """Feasible moves from s: [(action index, next state)] in action order."""
         got = self._moves.get(s)
         if got is None:
-            seg = self.area.segment_inside
-            got = []
-            for i, a in enumerate(self.actions):
-                nxt = step(s, a, self.step_len)
-                if seg((s[1], s[2]), (nxt[1], nxt[2])):
-                    got.append((i, nxt))
+            if self._fast and abs(s[0]) <= 1.5 * math.pi:       # |h + a| < 3π: _wrap ok
+                a, buf = self._arr, self._buf
+                c = fastgeom.moves(a.edges, a.bb, a.verts, a.tol, s[0], s[1], s[2], self._act,
+                                   self.step_len, buf)
+                got = [(int(i), State(h, n, e)) for i, h, n, e in buf[:c].tolist()]
+            else:
+                seg = self.area.segment_inside
+                got = []
+                for i, a in enumerate(self.actions):
+                    nxt = step(s, a, self.step_len)
+                    if seg((s[1], s[2]), (nxt[1], nxt[2])):
+                        got.append((i, nxt))
             self._moves.put(s, got)
         return got
 
-    def pair(self, s: State, steps: int) -> list[list[State]]:
+    def pair(self, s: State, steps: int) -> list[_Path]:
         key = (s, steps)
         got = self._pairs.get(key)
         if got is None:
-            got = lawnmower_pair(s, steps, self.area, self.actions, self.step_len)
+            got = [_Path(p) for p in
+                   lawnmower_pair_arrays(s, steps, self.area, self.actions, self.step_len)]
             self._pairs.put(key, got)
         else:
             self._pairs.move_to_end(key)
@@ -223,26 +262,36 @@ class _Epoch:
         """J of `states` with the root (if fantasized) and `before` as prefix."""
         if len(states) == 0:
             return 0.0
-        prefix = self.root_pts
-        if len(before):
-            prefix = np.concatenate([prefix, path_points(before)])
-        self.evaluations += 1
-        return float(self.obj.path_value(path_points(states), prefix if len(prefix) else None))
+        return self.J_points(path_points(states), self._prefix(before))
 
-    def best_terminal(self, short: Sequence[State]) -> tuple[float, list[State], bool]:
+    def _prefix(self, before: Sequence[State]) -> NDArray[np.float64]:
+        if len(before):
+            return np.concatenate([self.root_pts, path_points(before)])
+        return self.root_pts
+
+    def J_points(self, pts: NDArray[np.float64], prefix: NDArray[np.float64]) -> float:
+        """J of points (m, 2) after the prefix points (p, 2)."""
+        if len(pts) == 0:
+            return 0.0
+        self.evaluations += 1
+        return float(self.obj.path_value(pts, prefix if len(prefix) else None))
+
+    def best_terminal(self, short: Sequence[State]) -> tuple[float, Any, bool]:
         """Best of the lawnmower pair after `short` (from its end, or the root) for the
         remaining L − len(short) steps, valued after the short path's points.
-        Returns (value, path, complete); prefers complete paths."""
+        Returns (value, path, complete), path a `_Path` (or [] when no steps remain);
+        prefers complete paths."""
         steps = self.L - len(short)
         if steps <= 0:
             return 0.0, [], True
         end = short[-1] if len(short) else self.root
-        best: tuple[float, list[State], bool] | None = None
+        best: tuple[float, Any, bool] | None = None
+        prefix = self._prefix(short)
         for p in self.geom.pair(end, steps):
             full = len(p) == steps
             if best is not None and best[2] and not full:
                 continue
-            v = self.J(p, short)
+            v = self.J_points(p.pts, prefix)
             if best is None or (full and not best[2]) or (full == best[2] and v > best[0]):
                 best = (v, p, full)
         assert best is not None
@@ -298,7 +347,7 @@ class _PlannerBase:
             return ep.J(full)
         return ep.J(full[:ep.n])
 
-    def _leaf_value(self, ep: _Epoch, short: list[State]) -> tuple[float, list[State]]:
+    def _leaf_value(self, ep: _Epoch, short: list[State]) -> tuple[float, Any]:
         """V of a short path of n states: J_n + B_l(s_n) (−inf if B cannot be certified);
         without terminal reward J_n (terminal filled in at the end)."""
         jn = ep.J(short)
@@ -311,7 +360,8 @@ class _PlannerBase:
 
     def _root_lawnmower(self, ep: _Epoch) -> tuple[float, list[State], _Candidate]:
         """B_l(s_k) (full value of the best root lawnmower) and it as a candidate."""
-        b, lm, _ = ep.best_terminal([])
+        b, lm_path, _ = ep.best_terminal([])
+        lm = _as_states(lm_path)
         cand = _Candidate(b if self.terminal_reward else ep.J(lm[:ep.n]), lm[:ep.n], lm[ep.n:])
         return b, lm, cand
 
@@ -327,7 +377,7 @@ class _PlannerBase:
             if complete:
                 v = ep.J(short) + b
                 if v > best.value:
-                    full = short + term
+                    full = short + _as_states(term)
                     best = _Candidate(v, full[:ep.n], full[ep.n:])
         return best
 
@@ -335,7 +385,7 @@ class _PlannerBase:
                 lawnmower_value: float, iterations: int) -> PlanResult:
         short, term = list(inc.short), list(inc.terminal)
         if not self.terminal_reward and len(term) == 0 and ep.L > len(short):
-            _, term, _ = ep.best_terminal(short)        # contingency continuation
+            term = _as_states(ep.best_terminal(short)[1])   # contingency continuation
         if len(short) < ep.n and term:                 # re-split so path has n states
             full = short + term
             short, term = full[:ep.n], full[ep.n:]
@@ -454,7 +504,7 @@ class MCTSPlanner(_PlannerBase):
                         got = self._leaf_value(ep, states)
                         leaf_cache[key] = got
                         if got[0] > inc.value:
-                            inc = _Candidate(got[0], states, got[1])
+                            inc = _Candidate(got[0], states, _as_states(got[1]))
                         if got[0] > best_seen:
                             best_seen = got[0]
                     v = got[0]
@@ -501,7 +551,7 @@ class ExhaustivePlanner(_PlannerBase):
                 count += 1
                 v, term = self._leaf_value(ep, states)
                 if v > inc.value:
-                    inc = _Candidate(v, states, term)
+                    inc = _Candidate(v, states, _as_states(term))
                 continue
             for _, nxt in reversed(ep.geom.moves(s)):
                 stack.append((nxt, states + [nxt]))

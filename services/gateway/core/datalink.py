@@ -1,0 +1,55 @@
+"""The receiving end of the link's data delivery (pure; proto/LINK.md "Data delivery").
+
+The vehicle numbers every data frame with `lseq` (1, 2, … within one vehicle `boot`) and
+keeps it until acknowledged; after a reconnect it re-sends what was not acknowledged. This
+sequencer decides, frame by frame, whether a frame is new (hand it to the bus) or a
+duplicate (drop it), tracks the highest contiguous lseq received (what `data_ack` reports),
+and counts frames the vehicle had to give up (gaps).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class RxSequence:
+    boot: int | None = None     # the vehicle boot `last` refers to
+    last: int = 0               # highest contiguous lseq received of that boot
+    known: bool = False         # `last` is a real position (else the next frame sets it)
+    counters: dict[str, int] = field(default_factory=dict)
+
+    def _count(self, k: str, n: int = 1) -> None:
+        self.counters[k] = self.counters.get(k, 0) + n
+
+    def hello(self, boot: int | None, first_lseq: int | None) -> None:
+        """The vehicle's hello: its boot and the first lseq it is about to (re)send."""
+        if boot is None:
+            return
+        if boot != self.boot:
+            if self.boot is not None:
+                self._count("vehicle_reboots")
+            self.boot = boot
+            self.known = first_lseq is not None
+            self.last = (first_lseq - 1) if first_lseq is not None else 0
+            return
+        if first_lseq is not None and self.known and first_lseq > self.last + 1:
+            # the vehicle dropped frames it could not keep (its bound): they are lost
+            self._count("lseq_lost", first_lseq - self.last - 1)
+            self.last = first_lseq - 1
+
+    def accept(self, lseq: int | None) -> bool:
+        """True if the frame is new and must be handed on; False for a duplicate."""
+        if lseq is None:
+            self._count("rx_unsequenced")
+            return True
+        if not self.known:
+            self.known = True
+            self.last = lseq - 1
+        if lseq <= self.last:
+            self._count("rx_duplicates")
+            return False
+        if lseq > self.last + 1:
+            self._count("lseq_lost", lseq - self.last - 1)
+        self.last = lseq
+        return True

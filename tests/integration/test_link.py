@@ -1,0 +1,308 @@
+"""The vehicle link under a network fault, with real processes: router, mapping, navigation,
+sim, gateway and planner (`lawnmower`), a short lockstep mission. A userspace TCP proxy sits
+between gateway and sim; mid-mission it stops forwarding for 10 s, then resets every
+connection (what the sockets held is lost). The vehicle holds (lockstep: its clock stops),
+the link comes back, every DVL ping the sim produced reaches the bus and navigation exactly
+once, and no segment runs twice."""
+
+from __future__ import annotations
+
+import collections
+import queue
+import socket
+import struct
+import threading
+import time
+
+import msgpack
+
+from isobath import procs
+from proto import keys
+from proto import messages as msg
+
+STEPS = 5
+PAUSE_S = 10.0
+
+
+class PausableProxy:
+    """127.0.0.1:port → 127.0.0.1:upstream. `pause()` stops forwarding (and holds new
+    connections without reaching upstream); `reset()` resets every connection (RST: what
+    the sockets held is lost) and forwards again."""
+
+    def __init__(self, upstream: int) -> None:
+        self.upstream = upstream
+        self.ls = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.ls.bind(("127.0.0.1", 0))
+        self.ls.listen(8)
+        self.ls.settimeout(0.1)
+        self.port = self.ls.getsockname()[1]
+        self.paused = threading.Event()
+        self.stopping = threading.Event()
+        self.lock = threading.Lock()
+        self.socks: list[socket.socket] = []
+        self.accepted = 0
+        self.forwarded = 0
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _track(self, s: socket.socket) -> None:
+        with self.lock:
+            self.socks.append(s)
+
+    def _accept(self) -> None:
+        while not self.stopping.is_set():
+            try:
+                down, _ = self.ls.accept()
+            except (TimeoutError, OSError):
+                continue
+            self.accepted += 1
+            self._track(down)
+            threading.Thread(target=self._serve, args=(down,), daemon=True).start()
+
+    def _serve(self, down: socket.socket) -> None:
+        while self.paused.is_set() and not self.stopping.is_set() and down.fileno() >= 0:
+            time.sleep(0.02)       # the far side is unreachable while paused
+        if down.fileno() < 0 or self.stopping.is_set():
+            return
+        try:
+            up = socket.create_connection(("127.0.0.1", self.upstream), timeout=2.0)
+        except OSError:
+            down.close()
+            return
+        self._track(up)
+        for a, b in ((down, up), (up, down)):
+            threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
+
+    def _pump(self, src: socket.socket, dst: socket.socket) -> None:
+        src.settimeout(0.05)
+        while not self.stopping.is_set():
+            if self.paused.is_set():
+                time.sleep(0.02)
+                continue
+            try:
+                data = src.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                break
+            if not data:
+                break
+            try:
+                dst.sendall(data)
+                self.forwarded += len(data)
+            except OSError:
+                break
+        for s in (src, dst):
+            try:
+                s.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+
+    def pause(self) -> None:
+        self.paused.set()
+
+    def reset(self) -> None:
+        with self.lock:
+            socks, self.socks = self.socks, []
+        for s in socks:
+            try:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                s.close()
+            except OSError:
+                pass
+        self.paused.clear()
+
+    def close(self) -> None:
+        self.stopping.set()
+        self.reset()
+        self.ls.close()
+
+
+class Watch:
+    """Everything the test checks, collected from the bus."""
+
+    def __init__(self, st) -> None:
+        v = st.vehicle
+        self.q: queue.Queue = queue.Queue()
+        self.keys = {keys.vehicle_event(v): "event", keys.dvl(v): "dvl",
+                     keys.soundings(v): "soundings", keys.nav(v): "nav",
+                     keys.heartbeat("sim", v): "sim", keys.heartbeat("gateway", v): "gateway"}
+        self.subs = [st.session.declare_subscriber(
+            k, lambda s: self.q.put((str(s.key_expr), s.payload.to_bytes(), time.monotonic())))
+            for k in self.keys]
+        self.events: list[tuple[float, msg.VehicleEvent]] = []
+        self.dvl: collections.Counter[int] = collections.Counter()
+        self.sound: collections.Counter[int] = collections.Counter()
+        self.nav_t = -1.0
+        self.sim: list[tuple[float, float, dict]] = []      # (wall, vehicle t, counters)
+        self.gateway: dict = {}
+
+    def pump(self, seconds: float = 0.1) -> None:
+        end = time.monotonic() + seconds
+        while True:
+            try:
+                key, payload, wall = self.q.get(timeout=max(0.0, end - time.monotonic()))
+            except queue.Empty:
+                return
+            kind = self.keys[key]
+            if kind == "event":
+                self.events.append((wall, msg.VehicleEvent.decode(payload)))
+            elif kind == "dvl":
+                self.dvl[msg.Dvl.decode(payload).ping] += 1
+            elif kind == "soundings":
+                p = msgpack.unpackb(payload)["ping"]
+                if p >= 0:
+                    self.sound[p] += 1
+            elif kind == "nav":
+                self.nav_t = max(self.nav_t, msg.Nav.decode(payload).t)
+            elif kind == "sim":
+                h = msg.Heartbeat.decode(payload)
+                self.sim.append((wall, h.t, h.counters or {}))
+            elif kind == "gateway":
+                self.gateway = msg.Heartbeat.decode(payload).counters or {}
+
+    def until(self, pred, timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not pred():
+            assert time.monotonic() < deadline, f"timed out waiting for {what}"
+            self.pump(0.1)
+
+    def kinds(self, kind: str, after: float = 0.0) -> list[msg.VehicleEvent]:
+        return [e for w, e in self.events if e.kind == kind and w >= after]
+
+    def sim_t_at(self, wall: float) -> float | None:
+        """The sim's vehicle time in its last heartbeat before `wall`."""
+        ts = [t for w, t, _ in self.sim if w <= wall and t is not None]
+        return ts[-1] if ts else None
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+
+
+def test_link_pause_and_reset_loses_no_sounding_and_runs_no_segment_twice(stack_factory):
+    st = stack_factory({"mission": {"steps": STEPS}, "planner": {"kind": "lawnmower"}})
+    w = Watch(st)
+    sim_port = procs.free_port()
+    proxy = PausableProxy(sim_port)
+    try:
+        st.start("mapping")
+        st.start("navigation")
+        st.start("sim", "sim", ["--listen-tcp", f"127.0.0.1:{sim_port}"])
+        st.start("gateway", extra=["--vehicle", f"127.0.0.1:{proxy.port}"])
+        st.start("planner", extra=["--planner", "lawnmower"])
+
+        # mid-mission: a few seconds into step 1, while data is flowing
+        w.until(lambda: any(e.step == 1 for e in w.kinds("segment_accepted")), 90,
+                "step 1 accepted")
+        t_acc = w.kinds("segment_accepted")[-1].t
+        w.until(lambda: w.nav_t >= t_acc + 4.0, 30, "the vehicle under way on step 1")
+        proxy.pause()
+        paused_at = time.monotonic()
+        w.pump(PAUSE_S)
+        resumed_at = time.monotonic()
+        t_mid, t_end = w.sim_t_at(paused_at + 4.5), w.sim_t_at(resumed_at - 0.1)
+        proxy.reset()
+
+        w.until(lambda: w.kinds("link_up", after=resumed_at), 30, "link_up after the reset")
+        w.until(lambda: w.kinds("mission_complete"), 120, "mission_complete")
+
+        def all_delivered() -> bool:
+            if not w.sim:
+                return False
+            n = int(w.sim[-1][2].get("pings", -1))
+            return n > 0 and len(w.dvl) >= n and len(w.sound) >= n
+        w.until(all_delivered, 30, "every ping on the bus")
+        w.pump(1.0)     # late duplicates would show up here
+
+        # the vehicle held: in lockstep its clock stopped while the gateway was unreachable,
+        # and it said so with a hold frame, delivered when the link was back
+        assert t_mid is not None and t_end is not None
+        assert t_end == t_mid, f"vehicle clock ran on during the outage ({t_mid} → {t_end})"
+        holds = w.kinds("hold", after=paused_at)
+        assert holds and "gateway silent" in holds[0].detail, [e for _, e in w.events]
+        # the link went down and came back
+        assert w.kinds("link_down", after=paused_at)
+        assert w.kinds("link_up", after=resumed_at)
+
+        sim = w.sim[-1][2]
+        pings = int(sim["pings"])
+        assert pings == sim["dvl_pings"] > 0
+        # something was lost in the reset sockets and re-sent ...
+        assert sim.get("frames_resent", 0) > 0, sim
+        assert sim.get("retained_dropped", 0) == 0
+        # ... and every DVL ping reached the bus and navigation exactly once
+        assert set(w.dvl) == set(range(pings)), sorted(set(range(pings)) - set(w.dvl))[:20]
+        assert max(w.dvl.values()) == 1, [p for p, c in w.dvl.items() if c > 1][:20]
+        missing = sorted(set(range(pings)) - set(w.sound))
+        assert not missing, f"pings without a soundings batch: {missing[:20]}"
+        assert max(w.sound.values()) == 1, [p for p, c in w.sound.items() if c > 1][:20]
+        assert w.gateway.get("lseq_lost", 0) == 0, w.gateway
+
+        # no segment ran twice: each planner segment reached once, in order, and the
+        # vehicle accepted each exactly once
+        reached = [e.seq for e in w.kinds("segment_reached")]
+        assert reached == list(range(1, STEPS + 1)), reached
+        accepted = [e.seq for e in w.kinds("segment_accepted")]
+        assert len(accepted) == len(set(accepted)) == STEPS, accepted
+        assert sim["segment_accepted"] == STEPS, sim
+        # a 10 s outage in lockstep is not a silent planner: no contingency
+        assert not w.kinds("contingency")
+        assert proxy.accepted >= 2
+        print(f"\npings {pings}; sim: resent {sim.get('frames_resent')}, connects "
+              f"{sim.get('connects')}, holds {sim.get('holds')}; gateway: duplicates dropped "
+              f"{w.gateway.get('rx_duplicates', 0)}, link timeouts "
+              f"{w.gateway.get('link_timeouts', 0)}; vehicle clock held at {t_end:.1f} s")
+    finally:
+        w.close()
+        proxy.close()
+
+
+def test_silent_planner_contingency_finishes_the_mission(stack_factory):
+    """The planner hangs (SIGSTOP) after step 1 was accepted: at the waypoint the gateway
+    waits `--contingency-after` wall seconds (lockstep), then drives the last plan's
+    remainder as contingency segments to the mission's end. The planner's late segment for
+    a step the contingency already sent is superseded; no step runs twice; nothing is lost."""
+    import signal
+
+    st = stack_factory({"mission": {"steps": STEPS}, "planner": {"kind": "lawnmower"}})
+    w = Watch(st)
+    sim_port = procs.free_port()
+    try:
+        st.start("mapping")
+        st.start("navigation")
+        st.start("sim", "sim", ["--listen-tcp", f"127.0.0.1:{sim_port}"])
+        st.start("gateway", extra=["--vehicle", f"127.0.0.1:{sim_port}",
+                                   "--contingency-after", "2"])
+        planner = st.start("planner", extra=["--planner", "lawnmower"])
+        w.until(lambda: any(e.step == 1 for e in w.kinds("segment_accepted")), 90,
+                "step 1 accepted")
+        planner.popen.send_signal(signal.SIGSTOP)
+        try:
+            w.until(lambda: w.kinds("contingency"), 60, "the first contingency segment")
+        finally:
+            planner.popen.send_signal(signal.SIGCONT)
+        w.until(lambda: w.kinds("mission_complete"), 120, "mission_complete")
+        w.until(lambda: w.sim and len(w.sound) >= int(w.sim[-1][2].get("pings", 1 << 30)),
+                30, "every ping on the bus")
+        w.pump(1.0)
+
+        cont = w.kinds("contingency")
+        assert [e.step for e in cont] == [2, 3, 4] and all(e.seq is None for e in cont)
+        assert all("contingency" in e.detail for e in cont)
+        reached = w.kinds("segment_reached")
+        assert [e.step for e in reached] == [0, 1, 2, 3, 4], [(e.seq, e.step) for e in reached]
+        assert [e.seq for e in reached[:2]] == [1, 2]
+        assert all(e.seq is None and "contingency" in e.detail for e in reached[2:])
+        done = w.kinds("mission_complete")
+        assert len(done) == 1 and done[0].step == STEPS - 1
+        # the planner woke up and planned step 2: superseded, never sent
+        sup = [e for e in w.kinds("segment_rejected") if "superseded" in e.detail]
+        assert [(e.seq, e.step) for e in sup] == [(3, 2)], [e for _, e in w.events]
+        sim = w.sim[-1][2]
+        assert sim["segment_accepted"] == STEPS and sim.get("segment_rejected", 0) == 0, sim
+        pings = int(sim["pings"])
+        assert set(w.sound) == set(range(pings)) and max(w.sound.values()) == 1
+        assert set(w.dvl) == set(range(pings)) and max(w.dvl.values()) == 1
+    finally:
+        w.close()
