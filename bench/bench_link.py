@@ -226,7 +226,7 @@ def bench_parser(n_frames: int, seed: int = 0) -> bool:
         m = min(block, n_frames - made)
         idx = rng.integers(0, len(wire), m)
         parts = []
-        for j, i in enumerate(idx):
+        for i in idx:
             parts.append(wire[i])
             if rng.random() < 0.1:
                 kind = int(rng.integers(5))
@@ -264,15 +264,24 @@ def bench_parser(n_frames: int, seed: int = 0) -> bool:
             got += sum(1 for x in d.feed(data[i:]) if not isinstance(x, Exception))
         t_feed += time.perf_counter() - t0
         made += m
+    # the end of the stream: enough clean frames that a plausible header left waiting by
+    # the last garbage is resolved (they are counted too)
+    flush = 0
+    while flush * len(wire[0]) <= 4 + fr.MAX_FRAME:
+        flush += 1
+    got += sum(1 for x in d.feed(wire[0] * flush) if not isinstance(x, Exception))
+    n_frames_fed = n_frames + flush
     print(f"frame parser: {n_frames:,} valid frames ({total_bytes / 1e6:.1f} MB, of which "
           f"{garbage_bytes / 1e6:.2f} MB garbage after 10% of the frames), random "
           f"fragmentation 1..65536 B")
     print(f"  {n_frames / t_feed:,.0f} frames/s, {total_bytes / 1e6 / t_feed:.1f} MB/s "
           f"({t_feed:.1f} s)")
-    print(f"  valid frames read {got:,} of {n_frames:,}; garbage runs reported "
+    print(f"  valid frames read {got:,} of {n_frames_fed:,}; garbage runs reported "
           f"{d.errors:,}; bytes skipped {d.skipped:,}; max buffered {max_buffered:,} B "
           f"(bound {4 + fr.MAX_FRAME:,}); exceptions {exceptions}")
-    return exceptions == 0 and got >= n_frames and max_buffered < 4 + fr.MAX_FRAME
+    ok = exceptions == 0 and got >= n_frames_fed and max_buffered < 4 + fr.MAX_FRAME
+    print(f"no exception, every valid frame read, memory bounded: {'yes' if ok else 'NO'}")
+    return ok
 
 
 def main(argv: Sequence[str] | None = None) -> int:

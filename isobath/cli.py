@@ -24,6 +24,13 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--clock", help="lockstep (default), realtime or xFACTOR, e.g. x10")
     m.add_argument("--out", help="mission folder (default runs/<time>-<planner>)")
     m.add_argument("--timeout", type=float, help="give up after this many wall seconds")
+    r = sub.add_parser("report", help="rebuild summary.json, report.md and figures from a "
+                       "mission folder's log alone")
+    r.add_argument("mission", help="mission folder (holds log.mcap and mission.toml)")
+    r.add_argument("--log", help="an MCAP file or folder (default: the mission folder)")
+    r.add_argument("--config", help="mission file (default: MISSION/mission.toml)")
+    r.add_argument("--terrain", help="true terrain .npz (default: [sim] terrain)")
+    r.add_argument("--out", help="where to write (default: the mission folder)")
     t = sub.add_parser("terrain", help="write the default lake terrain (.npz) from a seed")
     t.add_argument("--out", default="configs/claytor_terrain.npz")
     t.add_argument("--seed", type=int, default=None)
@@ -31,6 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "mission":
         from isobath.mission import run
         return run(args)
+    if args.cmd == "report":
+        from isobath.fromlog import run as report
+        return report(args)
     if args.cmd == "terrain":
         from sim import claytor
         return claytor.main(["--out", args.out] + ([] if args.seed is None

@@ -7,14 +7,14 @@ import os
 import sys
 from typing import Any
 
+import numpy as np
+
 from common import bus
 from common.area import Area
 from common.config import clock_factor
 from sim.model import SimModel
 from sim.server import SimVehicleServer
 from sim.terrain import Terrain
-
-import numpy as np
 
 EPILOG = bus.help_epilog(
     subscribes=["TCP: the gateway's frames (proto/LINK.md): hello, heartbeat, segment, "

@@ -56,3 +56,12 @@ def test_short_lockstep_mission_writes_the_mission_folder(tmp_path):
     reached = [m for m in by_key[f"{v}/vehicle/event"] if m["kind"] == "segment_reached"]
     assert [m["seq"] for m in reached] == seqs
     assert any(m["kind"] == "mission_complete" for m in by_key[f"{v}/vehicle/event"])
+
+    # a report rebuilt from the log alone equals the one written at the end of the mission
+    again = tmp_path / "from_log"
+    r = subprocess.run([sys.executable, "-m", "isobath", "report", str(out), "--out", str(again)],
+                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s2 = json.loads((again / "summary.json").read_text())
+    assert s2 == s
+    assert (again / "report.md").read_text() == (out / "report.md").read_text()
