@@ -31,6 +31,18 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--config", help="mission file (default: MISSION/mission.toml)")
     r.add_argument("--terrain", help="true terrain .npz (default: [sim] terrain)")
     r.add_argument("--out", help="where to write (default: the mission folder)")
+    rp = sub.add_parser("replay", help="republish a recorded log onto zenoh")
+    rp.add_argument("log", help="an MCAP file or a mission folder")
+    rp.add_argument("--connect", default="tcp/127.0.0.1:7447", help="zenoh router endpoint")
+    rp.add_argument("--keys", action="append", help="glob of keys to replay (repeatable; "
+                    "default auv/*/nav and auv/*/dvl)")
+    pace = rp.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, help="times real time (default 1)")
+    pace.add_argument("--asap", action="store_true", help="as fast as consumers keep up")
+    rp.add_argument("--vehicle", default="690")
+    rp.add_argument("--wait-for", help="comma-separated services whose liveliness to await")
+    rp.add_argument("--match-timeout", type=float, default=10.0,
+                    help="seconds to wait for a subscriber on each key before sending")
     t = sub.add_parser("terrain", help="write the default lake terrain (.npz) from a seed")
     t.add_argument("--out", default="configs/claytor_terrain.npz")
     t.add_argument("--seed", type=int, default=None)
@@ -41,6 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "report":
         from isobath.fromlog import run as report
         return report(args)
+    if args.cmd == "replay":
+        from isobath.replay import run as replay
+        return replay(args)
     if args.cmd == "terrain":
         from sim import claytor
         return claytor.main(["--out", args.out] + ([] if args.seed is None
