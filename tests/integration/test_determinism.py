@@ -1,0 +1,68 @@
+"""Lockstep determinism: the same mission twice gives identical segments and epoch values,
+and the distributed run equals the in-process run of the same cores."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import msgpack
+import numpy as np
+import pytest
+
+from common import config as mcfg
+from isobath.inprocess import InProcessMission
+from services.logger.core.recorder import read_log
+
+from .conftest import REPO
+
+
+def run_mission(tmp_path, name, cfg_file):
+    out = tmp_path / name
+    r = subprocess.run([sys.executable, "-m", "isobath", "mission", "--config", str(cfg_file),
+                        "--out", str(out), "--timeout", "400"], cwd=REPO, capture_output=True,
+                       text=True, timeout=500)
+    assert r.returncode == 0, r.stderr[-3000:]
+    epochs, segments = {}, []
+    for key, payload, _, _ in read_log(out):
+        m = msgpack.unpackb(payload)
+        if key.endswith("plan/epoch"):
+            epochs[m["step"]] = m
+        elif key.endswith("plan/segment"):
+            segments.append((m["seq"], m["step"], tuple(m["start"]), tuple(m["end"]),
+                             m["heading"]))
+    return out, epochs, sorted(set(segments))
+
+
+@pytest.mark.parametrize("planner, steps, budget", [("lawnmower", 5, 300), ("mcts-tr", 4, 30)])
+def test_lockstep_is_reproducible_and_equals_in_process(tmp_path, planner, steps, budget):
+    cfg = mcfg.load(REPO / "configs" / "claytor.toml", {
+        "planner": {"kind": planner, "budget": budget, "seed": 3},
+        "mission": {"steps": steps}, "sim": {"seed": 3}})
+    cfg_file = tmp_path / "m.toml"
+    cfg_file.write_text(mcfg.dumps(cfg))
+    out1, ep1, seg1 = run_mission(tmp_path, "a", cfg_file)
+    out2, ep2, seg2 = run_mission(tmp_path, "b", cfg_file)
+    assert seg1 == seg2 and len(seg1) == steps
+    for k in range(steps):
+        for f in ("root", "chosen_value", "remainder_value", "lawnmower_value", "iterations"):
+            assert ep1[k].get(f) == ep2[k].get(f), (k, f)
+    s1 = json.loads((out1 / "summary.json").read_text())
+    s2 = json.loads((out2 / "summary.json").read_text())
+    assert s1["cumulative_reward"] == s2["cumulative_reward"]
+    assert s1["samples"] == s2["samples"]
+
+    res = InProcessMission(mcfg.load(cfg_file)).run()
+    for e in res["epochs"]:
+        d = ep1[e["step"]]
+        assert list(e["root"]) == list(d["root"])
+        assert e["chosen_value"] == d["chosen_value"]
+        assert e["lawnmower_value"] == d["lawnmower_value"]
+        assert e["remainder_value"] == d.get("remainder_value")
+        path = np.frombuffer(d["path"]["data"], "<f8").reshape(d["path"]["shape"])
+        np.testing.assert_array_equal(e["path"], path)
+    assert [b["cumulative_reward"] for b in res["bounds"]] == s1["cumulative_reward"]
+    ref = np.load(out1 / "samples.npz")
+    np.testing.assert_array_equal(res["snapshot"]["points"], ref["points"])
+    np.testing.assert_array_equal(res["snapshot"]["seqs"], ref["seqs"])
