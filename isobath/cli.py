@@ -43,6 +43,18 @@ def main(argv: list[str] | None = None) -> int:
     rp.add_argument("--wait-for", help="comma-separated services whose liveliness to await")
     rp.add_argument("--match-timeout", type=float, default=10.0,
                     help="seconds to wait for a subscriber on each key before sending")
+    ex = sub.add_parser("experiment", help="several planners over several seeds: a results "
+                        "table and comparison plots")
+    ex.add_argument("--config", help="mission file (default configs/claytor.toml)")
+    ex.add_argument("--planners", default="mcts-tr,mcts,lawnmower")
+    ex.add_argument("--seeds", type=int, default=10, help="number of seeds")
+    ex.add_argument("--seed0", type=int, default=0, help="first seed")
+    ex.add_argument("--steps", type=int, help="override [mission] steps")
+    ex.add_argument("--terrain", action="append", help="terrain .npz (repeatable)")
+    ex.add_argument("--jobs", type=int, default=2, help="parallel in-process runs")
+    ex.add_argument("--distributed", action="store_true",
+                    help="run full distributed missions instead of the in-process cores")
+    ex.add_argument("--out", default="runs/experiment")
     t = sub.add_parser("terrain", help="write the default lake terrain (.npz) from a seed")
     t.add_argument("--out", default="configs/claytor_terrain.npz")
     t.add_argument("--seed", type=int, default=None)
@@ -56,6 +68,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "replay":
         from isobath.replay import run as replay
         return replay(args)
+    if args.cmd == "experiment":
+        from isobath.experiment import run as experiment
+        return experiment(args)
     if args.cmd == "terrain":
         from sim import claytor
         return claytor.main(["--out", args.out] + ([] if args.seed is None
