@@ -9,7 +9,6 @@ import numpy as np
 import zenoh
 
 from common import bus
-
 from common.bus import Runtime
 from proto import keys
 from proto import messages as msg

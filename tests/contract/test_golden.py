@@ -16,7 +16,8 @@ from proto.schema import ProtoError
 
 EX = examples()
 BUS = {
-    "bus.nav": m.Nav, "bus.history_request": m.HistoryRequest, "bus.history": m.History, "bus.dvl": m.Dvl, "bus.soundings": m.Soundings, "bus.sample": m.Sample,
+    "bus.nav": m.Nav, "bus.history_request": m.HistoryRequest, "bus.history": m.History,
+    "bus.dvl": m.Dvl, "bus.soundings": m.Soundings, "bus.sample": m.Sample,
     "bus.watermark": m.Watermark, "bus.predict_request": m.PredictRequest,
     "bus.predict_reply": m.PredictReply, "bus.snapshot_request": m.SnapshotRequest,
     "bus.snapshot": m.Snapshot, "bus.grid": m.Grid, "bus.isobath": m.Isobath,
