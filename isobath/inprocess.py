@@ -67,6 +67,8 @@ class InProcessMission:
                         self._ingest(t, out)
                 else:
                     d = msg.Dvl(**f)
+                    for t, _tag, _ in self.nav.expire_pending(d.t):
+                        self._ingest(t, None)
                     pending = self.nav.counters["pending"]
                     out = self.nav.on_dvl(d.t, d.ranges, d.valid.astype(bool), tag=d.ping,
                                           janus_deg=d.janus_deg, azimuths_deg=d.azimuths_deg)

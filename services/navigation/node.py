@@ -79,6 +79,9 @@ class NavigationNode:
         d = self.rt.decode(msg.Dvl, payload, key)
         if d is None:
             return
+        # pings that waited too long for their nav are published (empty), never dropped
+        for t, ping, _ in self.core.expire_pending(d.t):
+            self._publish_out(t, ping, None)
         pending = self.core.counters["pending"]
         out = self.core.on_dvl(d.t, d.ranges, d.valid.astype(bool), tag=d.ping,
                                janus_deg=d.janus_deg, azimuths_deg=d.azimuths_deg)

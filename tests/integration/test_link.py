@@ -126,7 +126,8 @@ class Watch:
         self.q: queue.Queue = queue.Queue()
         self.keys = {keys.vehicle_event(v): "event", keys.dvl(v): "dvl",
                      keys.soundings(v): "soundings", keys.nav(v): "nav",
-                     keys.heartbeat("sim", v): "sim", keys.heartbeat("gateway", v): "gateway"}
+                     keys.heartbeat("sim", v): "sim", keys.heartbeat("gateway", v): "gateway",
+                     keys.plan_segment(v): "segment"}
         self.subs = [st.session.declare_subscriber(
             k, lambda s: self.q.put((str(s.key_expr), s.payload.to_bytes(), time.monotonic())))
             for k in self.keys]
@@ -136,6 +137,7 @@ class Watch:
         self.nav_t = -1.0
         self.sim: list[tuple[float, float, dict]] = []      # (wall, vehicle t, counters)
         self.gateway: dict = {}
+        self.planner_segments: dict[int, msg.Segment] = {}
 
     def pump(self, seconds: float = 0.1) -> None:
         end = time.monotonic() + seconds
@@ -160,6 +162,9 @@ class Watch:
                 self.sim.append((wall, h.t, h.counters or {}))
             elif kind == "gateway":
                 self.gateway = msg.Heartbeat.decode(payload).counters or {}
+            elif kind == "segment":
+                sg = msg.Segment.decode(payload)
+                self.planner_segments[sg.seq] = sg
 
     def until(self, pred, timeout: float, what: str) -> None:
         deadline = time.monotonic() + timeout
@@ -296,13 +301,77 @@ def test_silent_planner_contingency_finishes_the_mission(stack_factory):
         assert all(e.seq is None and "contingency" in e.detail for e in reached[2:])
         done = w.kinds("mission_complete")
         assert len(done) == 1 and done[0].step == STEPS - 1
-        # the planner woke up and planned step 2: superseded, never sent
-        sup = [e for e in w.kinds("segment_rejected") if "superseded" in e.detail]
-        assert [(e.seq, e.step) for e in sup] == [(3, 2)], [e for _, e in w.events]
+        # whatever the planner planned after it woke up (if it caught up: zenoh may have
+        # dropped it while it hung) is superseded, never sent: the vehicle accepted STEPS
+        # segments in all
+        late = sorted((sg.seq, sg.step) for sg in w.planner_segments.values() if sg.step >= 2)
+        sup = sorted((e.seq, e.step) for e in w.kinds("segment_rejected")
+                     if "superseded" in e.detail)
+        assert sup == late, [e for _, e in w.events]
         sim = w.sim[-1][2]
         assert sim["segment_accepted"] == STEPS and sim.get("segment_rejected", 0) == 0, sim
         pings = int(sim["pings"])
         assert set(w.sound) == set(range(pings)) and max(w.sound.values()) == 1
         assert set(w.dvl) == set(range(pings)) and max(w.dvl.values()) == 1
+    finally:
+        w.close()
+
+
+def test_realtime_contingency_is_sent_before_the_vehicle_runs_out(stack_factory):
+    """x10 clock, no planner process: the test publishes one epoch and its segment, as a
+    planner that then goes silent. The gateway sends each next step of that plan (path
+    remainder, then terminal) as a contingency segment ahead of arrival, so the vehicle never
+    holds, and ends the mission on the plan's last step."""
+    import math
+
+    import numpy as np
+
+    steps = 5
+    st = stack_factory({"mission": {"steps": steps}, "sim": {"clock": "x10"}})
+    v = st.vehicle
+    w = Watch(st)
+    sim_port = procs.free_port()
+    try:
+        st.start("sim", "sim", ["--listen-tcp", f"127.0.0.1:{sim_port}"])
+        st.start("gateway", extra=["--vehicle", f"127.0.0.1:{sim_port}"])
+        w.until(lambda: w.kinds("link_up"), 30, "link_up")
+        n0, e0, hdeg = st.cfg["vehicle"]["start"]
+        h = math.radians(hdeg)
+        states = np.array([[h, n0 + 30.0 * k * math.cos(h), e0 + 30.0 * k * math.sin(h)]
+                           for k in range(1, steps + 1)])
+        ep = msg.Epoch(step=0, t=0.0, root=(h, n0, e0), planner="test", horizon=4,
+                       chosen_value=1.0, lawnmower_value=0.5, iterations=1, plan_time_s=0.0,
+                       path=states[:4], segment=1, terminal=states[4:], mission_steps=steps)
+        seg = msg.Segment(seq=1, step=0, t=0.0, start=(n0, e0), end=tuple(states[0][1:]),
+                          heading=h, speed=1.6, depth=2.0, valid_until=600.0)
+        pubs = [st.session.declare_publisher(keys.plan_epoch(v)),
+                st.session.declare_publisher(keys.plan_segment(v))]
+        deadline = time.monotonic() + 20
+        while not all(p.matching_status.matching for p in pubs):
+            assert time.monotonic() < deadline, "the gateway never subscribed"
+            time.sleep(0.02)   # polling a status
+        pubs[0].put(ep.encode())
+        pubs[1].put(seg.encode())
+        w.until(lambda: w.kinds("mission_complete"), 60, "mission_complete")
+        w.pump(0.5)
+
+        events = [e for _, e in w.events]
+        cont = [e for e in events if e.kind == "contingency"]
+        assert [e.step for e in cont] == [1, 2, 3, 4], [(e.kind, e.step) for e in events]
+        reached = [e for e in events if e.kind == "segment_reached"]
+        assert [e.step for e in reached] == [0, 1, 2, 3, 4]
+        assert reached[0].seq == 1 and all(e.seq is None for e in reached[1:])
+        # each contingency step went out before the vehicle reached the end of the last one
+        order = [(e.kind, e.step) for e in events]
+        for k in range(1, steps):
+            assert order.index(("contingency", k)) < order.index(("segment_reached", k - 1))
+        # so the vehicle never ran out of segments between the first and the mission's end
+        i0 = next(i for i, e in enumerate(events) if e.kind == "segment_accepted")
+        i1 = next(i for i, e in enumerate(events) if e.kind == "mission_complete")
+        assert not [e for e in events[i0:i1] if e.kind in ("hold", "loiter")]
+        done = [e for e in events if e.kind == "mission_complete"]
+        assert len(done) == 1 and done[0].step == steps - 1
+        for p in pubs:
+            p.undeclare()
     finally:
         w.close()
