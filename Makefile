@@ -3,7 +3,7 @@ PY      ?= python3
 VENV    := .venv
 VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
-PLANNER ?= lawnmower
+PLANNER ?= mcts-tr
 STEPS   ?= 100
 SEED    ?= 0
 CLOCK   ?= lockstep
@@ -21,6 +21,7 @@ $(STAMP): pyproject.toml
 	test -x $(VPY) || $(PY) -m venv $(VENV)
 	$(VPY) -m pip install --quiet --upgrade pip
 	$(VPY) -m pip install --quiet -e ".[dev]"
+	$(VPY) -c "from services.planner.engine import warm_up; warm_up()"  # compile numba kernels once
 	touch $(STAMP)
 
 setup: $(STAMP)

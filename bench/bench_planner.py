@@ -279,20 +279,22 @@ def bench_real(budgets: Sequence[int], ks: Sequence[int] = STATE_STEPS) -> None:
     from services.planner.engine import RecedingHorizon
 
     cfg = config.load(MISSION_FILE)
-    default = int(cfg["planner"]["budget"])
+    default = PlannerConfig().budget                # the default budget (planner core)
+    configured = int(cfg["planner"]["budget"])      # the mission file's
     t0 = time.perf_counter()
     RecedingHorizon(cfg)                     # compiles / loads the kernels (warm-up)
     t_warm = time.perf_counter() - t0
     t0 = time.perf_counter()
     states = mission_states(cfg, ks)
     print(f"real objective: {MISSION_FILE}, {cfg['mission']['steps']}-step mission, "
-          f"horizon {cfg['planner']['horizon']}, default budget {default} iterations; "
+          f"horizon {cfg['planner']['horizon']}, default budget {default} iterations "
+          f"(mission file: {configured}); "
           f"compiled kernels: {fastgeom.AVAILABLE and fastobjective.AVAILABLE} "
           f"(warm-up {t_warm:.1f} s)")
     print(f"  in-process lawnmower mission to step {max(ks)}: {time.perf_counter() - t0:.1f} s;"
           f" {len(states)} planning states, {len(states[0].samples)}..."
           f"{len(states[-1].samples)} samples")
-    budgets = sorted(set([default, *budgets]))
+    budgets = sorted(set([default, configured, *budgets]))
     times: dict[int, list[float]] = {b: [] for b in budgets}
     its: dict[int, list[int]] = {b: [] for b in budgets}
     ratios: dict[int, list[float]] = {b: [] for b in budgets}
@@ -311,7 +313,7 @@ def bench_real(budgets: Sequence[int], ks: Sequence[int] = STATE_STEPS) -> None:
         print(row, flush=True)
     for b in budgets:
         tt, r = times[b], ratios[b]
-        tag = " (default)" if b == default else ""
+        tag = " (default)" if b == default else (" (mission file)" if b == configured else "")
         print(f"  mcts-tr {b:5d} iterations{tag}: epoch median {statistics.median(tt):.3f} s, "
               f"p95 {_pct(tt, 0.95):.3f} s, {sum(its[b]) / sum(tt):5.0f} it/s; value / "
               f"exhaustive median {statistics.median(r):.4f}, min {min(r):.4f}")

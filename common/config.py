@@ -25,7 +25,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "objective": {"beta": 2.0},
     "planner": {"kind": "mcts-tr", "horizon": 5, "step": 30.0,
                 "actions_deg": [-90.0, -45.0, -15.0, 0.0, 15.0, 45.0, 90.0], "seed": 0,
-                "budget": 300, "deadline_s": 5.0, "exploration": 0.7,
+                "budget": 2000, "deadline_s": 5.0, "exploration": 0.7,
                 "sample_delay_s": 3.0},
     "vehicle": {"start": None, "speed": 1.6, "depth": 2.0},
     "sim": {"terrain": "", "clock": "lockstep", "dvl_rate": 10.0, "janus_deg": 30.0,

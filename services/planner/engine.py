@@ -48,12 +48,19 @@ class GPObjective:
             if fast and fastobjective.AVAILABLE else None
 
     def path_value(self, points: np.ndarray, prefix: np.ndarray | None = None) -> float:
+        if self._fast is not None:
+            return self._fast.path_value(points, prefix)
         pts = np.asarray(points, float).reshape(-1, 2)
         if len(pts) == 0:
             return 0.0
-        if self._fast is not None:
-            return self._fast.path_value(pts, prefix)
         return float(path_reward(self.gp, pts, self.level, self.beta, prefix=prefix))
+
+
+def warm_up() -> None:
+    """Compile the planner's kernels, or load them from numba's disk cache (__pycache__):
+    ~15 s the first time in a fresh checkout, ~0.3 s afterwards."""
+    fastgeom.warm_up()
+    fastobjective.warm_up()
 
 
 def gp_params(cfg: dict[str, Any]) -> tuple[GPParams, PriorLine]:
@@ -90,8 +97,7 @@ class RecedingHorizon:
             actions_deg=list(pl["actions_deg"]), budget=int(pl["budget"]),
             exploration=float(pl["exploration"]))
         self.deadline_s = float(pl["deadline_s"])
-        fastgeom.warm_up()              # compile / load the kernels before the first epoch
-        fastobjective.warm_up()
+        warm_up()                       # compile / load the kernels before the first epoch
         n, e, hdeg = cfg["vehicle"]["start"]
         self.states: list[tuple[float, float, float]] = [(math.radians(hdeg), n, e)]
         self.prev: Any = None

@@ -6,7 +6,9 @@ the retained samples within `local_radius` of p_i (`d² <= R²`, from a uniform 
 once per objective) and the fantasy points within the radius (same `<=` rule on squared
 coordinate differences as `LocalGP`), factorizes K + σ_n² I over [samples, fantasy] row
 by row (Cholesky), and reads the data-only posterior off the samples' leading block. So
-it equals `path_reward` up to rounding (tests: 1e-9 on J); no approximation is made.
+it equals `path_reward` up to rounding (the kernel's sums may be reassociated, fastmath;
+J agrees to ~1e-13, tests: 1e-9); no approximation is made. Deterministic: the same
+calls give the same bits.
 
 Shortcuts, all exact:
 
@@ -55,17 +57,28 @@ def _prior(pn: float, pe: float, line: np.ndarray, depth_max: float, width: floa
     return max(depth_max * (1.0 - (d / width) ** 2), 0.0)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
 def _rewards(q: np.ndarray, pre: np.ndarray, prev_q: np.ndarray, prev_r: np.ndarray,
              S: np.ndarray, resid: np.ndarray, KSS: np.ndarray, cell_start: np.ndarray,
-             origin: np.ndarray, inv_cell: float, nx: int, ny: int, sf2: float, sn2: float,
-             g: float, R: float, line: np.ndarray, depth_max: float, width: float,
-             level: float, beta: float, out: np.ndarray) -> int:
+             par: np.ndarray, nx: int, ny: int, out: np.ndarray) -> tuple[int, float]:
     """Rewards (m,) of path q (m, 2) after prefix pre (p, 2) into out. The leading points
     shared with prev_q (the last path scored after the same prefix, rewards prev_r) are
     copied. S (N, 2) samples sorted by grid cell, resid (N,) their residuals, cell_start
-    (nx·ny + 1,) CSR offsets; KSS (N, N) their kernel matrix, or (0, 0) to compute it on
-    the fly. Returns the number of points reused."""
+    (nx·ny + 1,) CSR offsets of the cells (origin par[4:6], size 1/par[6]); KSS (N, N)
+    their kernel matrix, or (0, 0) to compute it on the fly. par: sf2, sn2, g = −1/(2ℓ²),
+    R, origin (2), 1/cell, level, beta, depth_max, width, prior line (4) (`_params`).
+    Returns (number of points reused, Σ out)."""
+    sf2 = par[0]
+    sn2 = par[1]
+    g = par[2]
+    R = par[3]
+    origin = par[4:6]
+    inv_cell = par[6]
+    level = par[7]
+    beta = par[8]
+    depth_max = par[9]
+    width = par[10]
+    line = par[11:15]
     m = q.shape[0]
     p = pre.shape[0]
     R2 = R * R
@@ -79,7 +92,6 @@ def _rewards(q: np.ndarray, pre: np.ndarray, prev_q: np.ndarray, prev_r: np.ndar
     tot = N + p + m
     idx = np.empty(max(N, 1), dtype=np.int64)
     X = np.empty((tot, 2))
-    kv = np.empty(tot)
     vv = np.empty(tot)
     zz = np.empty(max(N, 1))
     cap = 0
@@ -190,7 +202,10 @@ def _rewards(q: np.ndarray, pre: np.ndarray, prev_q: np.ndarray, prev_r: np.ndar
         var = max(sf2 - sd, 0.0)
         var_a = var * sn2 / (var + sn2)
         out[i] = max(beta * math.sqrt(var) - dev, 0.0) - max(beta * math.sqrt(var_a) - dev, 0.0)
-    return c0
+    total = 0.0
+    for i in range(m):
+        total += out[i]
+    return c0, total
 
 
 class FastGPObjective:
@@ -216,6 +231,9 @@ class FastGPObjective:
         pts = np.array(gp.samples.points, dtype=float).reshape(-1, 2)
         resid = np.array(gp.residuals(), dtype=float).reshape(-1)
         self._build_grid(pts, resid)
+        self._par = np.array([self._sf2, self._sn2, self._g, self._R, self._origin[0],
+                              self._origin[1], self._inv_cell, self.level, self.beta,
+                              self._depth_max, self._width, *self._line], dtype=float)
         self._memo: OrderedDict[bytes, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._memo_size = int(memo)
         self.points_scored = 0        # points whose reward was computed (not reused)
@@ -255,9 +273,12 @@ class FastGPObjective:
 
     def path_rewards(self, points: np.ndarray, prefix: np.ndarray | None = None) -> np.ndarray:
         """Reward of each point (m,) of `points` (m, 2) after `prefix` (p, 2) (module doc)."""
-        q = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 2))
-        pre = np.zeros((0, 2)) if prefix is None else \
-            np.ascontiguousarray(np.asarray(prefix, dtype=float).reshape(-1, 2))
+        return self._score(points, prefix)[0].copy()
+
+    def _score(self, points: np.ndarray, prefix: np.ndarray | None
+               ) -> tuple[np.ndarray, float]:
+        q = _points(points)
+        pre = _EMPTY_Q if prefix is None else _points(prefix)
         key = pre.tobytes()
         got = self._memo.get(key)
         if got is None:
@@ -266,18 +287,16 @@ class FastGPObjective:
             prev_q, prev_r = got
             self._memo.move_to_end(key)
         out = np.empty(len(q))
+        total = 0.0
         if len(q):
-            reused = _rewards(q, pre, prev_q, prev_r, self._S, self._resid, self._K,
-                              self._cell_start,
-                              self._origin, self._inv_cell, self._nx, self._ny, self._sf2,
-                              self._sn2, self._g, self._R, self._line, self._depth_max,
-                              self._width, self.level, self.beta, out)
+            reused, total = _rewards(q, pre, prev_q, prev_r, self._S, self._resid, self._K,
+                                     self._cell_start, self._par, self._nx, self._ny, out)
             self.points_reused += reused
             self.points_scored += len(q) - reused
-        self._memo[key] = (q, out)
+        self._memo[key] = (q.copy() if q is points else q, out)
         if len(self._memo) > self._memo_size:
             self._memo.popitem(last=False)
-        return out
+        return out, total
 
     def path_value(self, points: np.ndarray, prefix: np.ndarray | None = None) -> float:
         """J = Σ rewards of `points` (m, 2) after `prefix` (p, 2) (DESIGN §4.4), m."""
@@ -286,11 +305,19 @@ class FastGPObjective:
             if len(pts) == 0:
                 return 0.0
             return float(path_reward(self.gp, pts, self.level, self.beta, prefix=prefix))
-        return float(self.path_rewards(points, prefix).sum())
+        return self._score(points, prefix)[1]
 
 
 _EMPTY_Q = np.zeros((0, 2))
 _EMPTY_R = np.zeros(0)
+
+
+def _points(a: np.ndarray) -> np.ndarray:
+    """a as a C-contiguous float64 (n, 2) array (itself when it already is one)."""
+    if type(a) is np.ndarray and a.dtype == np.float64 and a.ndim == 2 and a.shape[1] == 2 \
+            and a.flags.c_contiguous:
+        return a
+    return np.ascontiguousarray(np.asarray(a, dtype=float).reshape(-1, 2))
 
 
 def warm_up() -> None:
@@ -298,8 +325,8 @@ def warm_up() -> None:
     if not AVAILABLE:
         return
     S = np.array([[0.0, 0.0], [3.0, 4.0]])
+    par = np.array([25.0, 6.25, -1.0 / 3200.0, 40.0, 0.0, 0.0, 0.1, 15.0, 2.0, 25.0, 300.0,
+                    0.0, 0.0, 1.0, 1.0])
     _rewards(np.array([[1.0, 1.0], [2.0, 2.0]]), np.array([[0.0, 1.0]]), _EMPTY_Q, _EMPTY_R,
              S, np.array([0.5, -0.5]), np.zeros((0, 0)), np.array([0, 2], dtype=np.int64),
-             np.zeros(2), 0.1,
-             1, 1, 25.0, 6.25, -1.0 / 3200.0, 40.0, np.array([0.0, 0.0, 1.0, 1.0]), 25.0,
-             300.0, 15.0, 2.0, np.empty(2))
+             par, 1, 1, np.empty(2))

@@ -113,3 +113,45 @@ def test_grid_and_validation() -> None:
         Area([[0, 0], [10, 10], [0, 10], [10, 0]])          # bow tie
     with pytest.raises(ValueError):
         Area([[0, 0], [1, 1], [2, 2]])                      # zero area
+
+
+# -------------------------------------------------------------- the compiled twins
+def _random_segments(area: Area, n: int, seed: int) -> list[tuple[float, float, float, float]]:
+    """Segments from points inside the area: random ones, ones on the vertex lattice (along
+    edges, through vertices) and ones ending within ~tol of the boundary."""
+    from common.area import DEFAULT_TOL
+
+    rng = np.random.default_rng(seed)
+    n0, e0, n1, e1 = area.bbox
+    verts = np.asarray(area.polygon)
+    out = []
+    while len(out) < n:
+        kind = rng.integers(3)
+        if kind == 0:
+            a = rng.uniform([n0, e0], [n1, e1])
+            b = a + rng.normal(0.0, 0.3 * (n1 - n0), 2)
+        elif kind == 1:
+            a = verts[rng.integers(len(verts))] + rng.integers(-2, 3, 2) * 2.5
+            b = verts[rng.integers(len(verts))] + rng.integers(-2, 3, 2) * 2.5
+        else:
+            i = rng.integers(len(verts))
+            p, q = verts[i], verts[(i + 1) % len(verts)]
+            a = rng.uniform([n0, e0], [n1, e1])
+            b = p + rng.uniform() * (q - p) + rng.choice([-2, -1, 0, 1, 2]) * DEFAULT_TOL
+        if area._contains1(float(a[0]), float(a[1])):
+            out.append((float(a[0]), float(a[1]), float(b[0]), float(b[1])))
+    return out
+
+
+@pytest.mark.parametrize("poly", [SQUARE, L_SHAPE, U_SHAPE, SQUARE[::-1]])
+def test_compiled_segment_check_equals_reference(poly: list) -> None:
+    from services.planner.core import fastgeom
+
+    if not fastgeom.AVAILABLE:
+        pytest.skip("numba not available")
+    area = Area(poly)
+    arr = fastgeom.area_arrays(area)
+    for ax, ay, bx, by in _random_segments(area, 600, seed=len(poly)):
+        assert fastgeom._contains1(arr.edges, arr.tol, bx, by) == area._contains1(bx, by)
+        assert fastgeom._segment_from_inside(arr.edges, arr.bb, arr.verts, arr.tol, ax, ay,
+                                             bx, by) == area._segment_from_inside(ax, ay, bx, by)

@@ -205,10 +205,12 @@ def test_backtracks_out_of_a_dead_end_corridor() -> None:
     area = Area([[0, 0], [0, 200], [200, 200], [200, 110], [320, 110], [320, 90],
                  [200, 90], [200, 0]])
     s = State(0.0, 100.0, 100.0)
-    for path in lawnmower_pair(s, 100, area, ACTIONS, D):
+    pair = lawnmower_pair(s, 100, area, ACTIONS, D)
+    for path in pair:
         assert len(path) == 100                      # the greedy rule would die in the corridor
         _check_path(area, s, path, 100)
         assert max(p.north for p in path) <= 200.0 + 1e-9
+    assert pair == lawnmower_pair(s, 100, area, ACTIONS, D, fast=False)   # compiled search
 
 
 def test_dead_end_start_stops_early() -> None:
@@ -223,3 +225,58 @@ def test_needs_right_angle_turns() -> None:
     area = Area(CONVEX["rect"])
     with pytest.raises(ValueError, match="90"):
         lawnmower_pair(State(0.0, 100.0, 100.0), 10, area, [0.0, math.radians(45)], D)
+
+
+# -------------------------------------------------------------- compiled = reference
+def _mixed_states(area: Area, count: int, seed: int) -> list[State]:
+    """Random states, a third of them on the 30 m grid with axis headings (lanes along the
+    edges of axis-aligned polygons, lattice points on the boundary)."""
+    rng = np.random.default_rng(seed)
+    n0, e0, n1, e1 = area.bbox
+    out = []
+    while len(out) < count:
+        p = rng.uniform([n0, e0], [n1, e1])
+        h = float(rng.uniform(-math.pi, math.pi))
+        if rng.random() < 0.35:
+            p = np.round(p / D) * D
+            h = float(rng.choice([0.0, math.pi / 2, -math.pi / 2, math.pi]))
+        if area.contains(p):
+            out.append(State(h, float(p[0]), float(p[1])))
+    return out
+
+
+@pytest.mark.parametrize("name,poly", list(CONVEX.items()) + list(NON_CONVEX.items()))
+def test_compiled_lawnmower_equals_reference(name: str, poly: list) -> None:
+    from services.planner.core import fastgeom
+
+    if not fastgeom.AVAILABLE:
+        pytest.skip("numba not available")
+    area = Area(poly)
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    for s in _mixed_states(area, 120, seed=zlib.crc32(name.encode()) + 1):
+        n = int(rng.integers(1, 110))
+        ref = lawnmower_pair(s, n, area, ACTIONS, D, fast=False)
+        assert lawnmower_pair(s, n, area, ACTIONS, D) == ref      # bit for bit
+        side = int(rng.choice([1, -1]))
+        assert lawnmower(s, n, area, ACTIONS, D, side) == \
+            lawnmower(s, n, area, ACTIONS, D, side, fast=False)
+    # outside start, zero steps
+    out = State(0.0, area.bbox[2] + 100.0, area.bbox[3] + 100.0)
+    assert lawnmower_pair(out, 10, area, ACTIONS, D) == [[], []]
+    assert lawnmower_pair(_mixed_states(area, 1, 0)[0], 0, area, ACTIONS, D) == [[], []]
+
+
+def test_compiled_moves_equal_feasible_actions() -> None:
+    from services.planner.core import fastgeom
+    from services.planner.core.planners import PlannerConfig, _Geometry
+
+    if not fastgeom.AVAILABLE:
+        pytest.skip("numba not available")
+    for name, poly in list(CONVEX.items()) + list(NON_CONVEX.items()):
+        area = Area(poly)
+        geom = _Geometry(area, PlannerConfig())
+        for s in _mixed_states(area, 150, seed=zlib.crc32(name.encode())):
+            want = [(ACTIONS.index(a), nxt) for a, nxt in feasible_actions(s, area, ACTIONS, D)]
+            assert geom.moves(s) == want
+        outside = State(0.0, area.bbox[2] + 50.0, 0.0)
+        assert geom.moves(outside) == []

@@ -152,13 +152,17 @@ def _segment_from_inside(edges: np.ndarray, bb: np.ndarray, verts: np.ndarray, t
             if rx * rx + ry * ry <= tol2:
                 ts[nt] = t
                 nt += 1
-    for i in range(nt):
-        ts[i] = min(1.0, max(0.0, ts[i]))
+    for i in range(nt):          # clamp, then insertion sort (a handful of values)
+        t = min(1.0, max(0.0, ts[i]))
+        j = i
+        while j > 0 and ts[j - 1] > t:
+            ts[j] = ts[j - 1]
+            j -= 1
+        ts[j] = t
     ts[nt] = 1.0
-    srt = np.sort(ts[:nt])
     prev = 0.0
     for i in range(nt + 1):
-        t = srt[i] if i < nt else 1.0
+        t = ts[i]
         if t - prev > 1e-12:
             m = 0.5 * (prev + t)
             if not _contains1(edges, tol, ax + m * dx, ay + m * dy):
@@ -358,8 +362,19 @@ def _turn_ahead(edges: np.ndarray, bb: np.ndarray, verts: np.ndarray, tol: float
     return False
 
 
-_DI = (1, 0, -1, 0)
-_DJ = (0, 1, 0, -1)
+@njit(cache=True, nogil=True)
+def _cand(cands: np.ndarray, k: int, sign: int, i: int, j: int, q: int, mode: int, w: int,
+          t: int) -> None:
+    """Row k of cands: the move `sign` from lattice (i, j, q) into controller mode/w/t
+    (`lawnmower._rule`: q2 = (q + sign) mod 4, one step along heading q2)."""
+    q2 = (q + sign) % 4
+    cands[k, 0] = sign
+    cands[k, 1] = i + (1 if q2 == 0 else (-1 if q2 == 2 else 0))
+    cands[k, 2] = j + (1 if q2 == 1 else (-1 if q2 == 3 else 0))
+    cands[k, 3] = q2
+    cands[k, 4] = mode
+    cands[k, 5] = w
+    cands[k, 6] = t
 
 
 @njit(cache=True, nogil=True)
@@ -378,24 +393,13 @@ def _ordered(edges: np.ndarray, bb: np.ndarray, verts: np.ndarray, tol: float,
     if mode == LANE:
         side_q = 1 if w > 0 else 3
         s = 1 if (q + 1) % 4 == side_q else -1
-        sg = (0, s, -s)
-        md = (LANE, CROSS, CROSS)
-        ws = (w, w, -w)
-        tt = (0, s, -s)
+        _cand(cands, 0, 0, i, j, q, LANE, w, 0)
+        _cand(cands, 1, s, i, j, q, CROSS, w, s)
+        _cand(cands, 2, -s, i, j, q, CROSS, -w, -s)
     else:
-        sg = (t, 0, -t)
-        md = (LANE, CROSS, LANE)
-        ws = (w, w, -w)
-        tt = (0, t, 0)
-    for k in range(3):
-        q2 = (q + sg[k]) % 4
-        cands[k, 0] = sg[k]
-        cands[k, 1] = i + _DI[q2]
-        cands[k, 2] = j + _DJ[q2]
-        cands[k, 3] = q2
-        cands[k, 4] = md[k]
-        cands[k, 5] = ws[k]
-        cands[k, 6] = tt[k]
+        _cand(cands, 0, t, i, j, q, LANE, w, 0)
+        _cand(cands, 1, 0, i, j, q, CROSS, w, t)
+        _cand(cands, 2, -t, i, j, q, LANE, -w, 0)
     if mode == LANE:
         nxt = np.empty(3)
         if _move(edges, bb, verts, tol, st[0], st[1], st[2], acts[0], step_len, nxt):
@@ -416,9 +420,9 @@ def search_lawnmower(edges: np.ndarray, bb: np.ndarray, verts: np.ndarray, tol: 
     """The reference's backtracking search (`lawnmower._search` after its rule pass), from
     (h0, n0, e0) (inside): the path into out (n_steps, 3); returns its length. fail: the
     dead-end memo over lattice (i + off, j + off, q) (shared by the two sides of a pair;
-    entries >= 2**62 mean none); a lattice index outside it raises IndexError (the caller
-    then runs the reference)."""
-    INF = 1 << 60
+    entries >= 2**62 mean none). Returns −2 if a lattice index falls outside the memo
+    (impossible inside a bounded area with off >= lane_cap; the caller then runs the
+    reference)."""
     acts = np.array([a0, ap, am])
     lane = np.empty((lane_cap + 1, 3))
     depth_max = n_steps + 1
@@ -451,7 +455,7 @@ def search_lawnmower(edges: np.ndarray, bb: np.ndarray, verts: np.ndarray, tol: 
             cj = cands[top, c, 2] + off
             cq = cands[top, c, 3]
             if ci < 0 or cj < 0 or ci >= fail.shape[0] or cj >= fail.shape[1]:
-                raise IndexError("lattice index outside the memo")
+                return -2
             if fail[ci, cj, cq] <= remaining - 1:
                 continue
             sgn = cands[top, c, 0]
@@ -477,7 +481,7 @@ def search_lawnmower(edges: np.ndarray, bb: np.ndarray, verts: np.ndarray, tol: 
             kj = ctrl[top, 1] + off
             kq = ctrl[top, 2]
             if ki < 0 or kj < 0 or ki >= fail.shape[0] or kj >= fail.shape[1]:
-                raise IndexError("lattice index outside the memo")
+                return -2
             if remaining < fail[ki, kj, kq]:
                 fail[ki, kj, kq] = remaining
             if top > best_len:
@@ -496,6 +500,40 @@ def search_lawnmower(edges: np.ndarray, bb: np.ndarray, verts: np.ndarray, tol: 
             out[k, 1] = st[k + 1, 1]
             out[k, 2] = st[k + 1, 2]
     return best_len
+
+
+@njit(cache=True, nogil=True)
+def lawnmower_pair(edges: np.ndarray, bb: np.ndarray, verts: np.ndarray, tol: float,
+                   h0: float, n0: float, e0: float, n_steps: int, a0: float, ap: float,
+                   am: float, step_len: float, lane_cap: int, cap: int, out: np.ndarray,
+                   pts: np.ndarray, lens: np.ndarray) -> bool:
+    """`lawnmower.lawnmower_pair` from (h0, n0, e0): side 0 starboard, 1 port, each the
+    rule (`rule_lawnmower`) or, at its dead end, the search (`search_lawnmower`) with the
+    dead-end memo shared by the sides. Writes out (2, n_steps, 3) [heading, north, east],
+    pts (2, n_steps, 2) [north, east] and lens (2,); False if the caller must run the
+    reference instead (see `search_lawnmower`)."""
+    lens[0] = 0
+    lens[1] = 0
+    if n_steps <= 0 or not _contains1(edges, tol, n0, e0):
+        return True
+    off = lane_cap + 1
+    fail = np.empty((0, 0, 4), dtype=np.int64)
+    for k in range(2):
+        side = 1 if k == 0 else -1
+        got = rule_lawnmower(edges, bb, verts, tol, h0, n0, e0, n_steps, side, a0, ap, am,
+                             step_len, lane_cap, out[k])
+        if got != n_steps:
+            if fail.shape[0] == 0:
+                fail = np.full((2 * off + 1, 2 * off + 1, 4), 1 << 60, dtype=np.int64)
+            got = search_lawnmower(edges, bb, verts, tol, h0, n0, e0, n_steps, side, a0, ap,
+                                   am, step_len, lane_cap, cap, fail, off, out[k])
+            if got < 0:
+                return False
+        lens[k] = got
+        for i in range(got):
+            pts[k, i, 0] = out[k, i, 1]
+            pts[k, i, 1] = out[k, i, 2]
+    return True
 
 
 class AreaArrays:
@@ -542,3 +580,5 @@ def warm_up() -> None:
     fail = np.full((21, 21, 4), 1 << 60, dtype=np.int64)
     search_lawnmower(edges, bb, verts, 1e-9, 0.0, 0.05, 0.05, 3, 1, 0.0, PI / 2, -PI / 2,
                      0.3, 8, 1000, fail, 10, np.empty((3, 3)))
+    lawnmower_pair(edges, bb, verts, 1e-9, 0.0, 0.05, 0.05, 3, 0.0, PI / 2, -PI / 2, 0.3, 8,
+                   1000, np.empty((2, 3, 3)), np.empty((2, 3, 2)), np.zeros(2, dtype=np.int64))

@@ -36,6 +36,13 @@ steps keeps this polynomial. If no 0/±90° continuation of the requested length
 all (e.g. s points into a corner), or a safety cap on the search is hit, the path stops
 early: it is the longest prefix found, so `len(path) < n_steps` means "no feasible
 lawnmower of that length from s". A start state outside the area gives empty paths.
+
+Speed: the rule and the search also exist as compiled kernels (`fastgeom`), used by
+default: the rule walks whole lanes (the lane change at the last feasible spot J of the
+lane is found by scanning the turns from the lane's end backwards, as `_Moves.turn_ahead`
+does), the search is this module's, with the same move order, memo and cap, and every
+move is the same float computation. The results are bit-for-bit those of the code below
+(`fast=False`; tests compare them on convex and non-convex areas).
 """
 
 from __future__ import annotations
@@ -185,13 +192,10 @@ def _fast(state: State, n_steps: int, area: Area, actions: Sequence[float], step
         off = cap + 1
         memo.append(np.full((2 * off + 1, 2 * off + 1, 4), _INF, dtype=np.int64))
     limit = max_expansions if max_expansions is not None else 50 * n_steps + 1000
-    try:
-        got = fastgeom.search_lawnmower(arr.edges, arr.bb, arr.verts, arr.tol, state[0],
-                                        state[1], state[2], n_steps, side, a0, ap, am,
-                                        float(step_len), cap, limit, memo[0], cap + 1, out)
-    except IndexError:     # cannot happen inside a bounded area; keep the reference then
-        return None
-    return out[:got]
+    got = fastgeom.search_lawnmower(arr.edges, arr.bb, arr.verts, arr.tol, state[0], state[1],
+                                    state[2], n_steps, side, a0, ap, am, float(step_len), cap,
+                                    limit, memo[0], cap + 1, out)
+    return out[:got] if got >= 0 else None
 
 
 def lawnmower(state: State, n_steps: int, area: Area, actions: Sequence[float],
@@ -309,9 +313,26 @@ def lawnmower_pair_arrays(state: State, n_steps: int, area: Area, actions: Seque
                           step_len: float) -> list[np.ndarray]:
     """`lawnmower_pair` as arrays (m, 3) [heading, north, east], by the compiled kernels
     (the dead-end memo shared by the two sides, as in the reference)."""
-    state = State(float(state[0]), float(state[1]), float(state[2]))
-    if n_steps <= 0 or not area._contains1(state[1], state[2]):   # = area.contains
-        return [np.zeros((0, 3)), np.zeros((0, 3))]
+    return [a for a, _ in lawnmower_pair_points(state, n_steps, area, actions, step_len)]
+
+
+def lawnmower_pair_points(state: State, n_steps: int, area: Area, actions: Sequence[float],
+                          step_len: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`lawnmower_pair_arrays` with each path's points: [(arr (m, 3), pts (m, 2))]."""
+    h, n, e = float(state[0]), float(state[1]), float(state[2])
+    if fastgeom.AVAILABLE and abs(h) <= 2.0 * math.pi and n_steps > 0:
+        a0, ap, am = _turns(tuple(actions))
+        arr = fastgeom.area_arrays(area)
+        out = np.empty((2, n_steps, 3))
+        pts = np.empty((2, n_steps, 2))
+        lens = np.zeros(2, dtype=np.int64)
+        if fastgeom.lawnmower_pair(arr.edges, arr.bb, arr.verts, arr.tol, h, n, e, n_steps,
+                                   a0, ap, am, float(step_len), arr.lane_cap(step_len),
+                                   50 * n_steps + 1000, out, pts, lens):
+            return [(out[k, :lens[k]], pts[k, :lens[k]]) for k in range(2)]
+    state = State(h, n, e)
+    if n_steps <= 0 or not area._contains1(n, e):   # = area.contains
+        return [(np.zeros((0, 3)), np.zeros((0, 2)))] * 2
     move: _Moves | None = None
     fail: dict[tuple[int, int, int], int] = {}
     memo: list[np.ndarray] = []
@@ -323,5 +344,5 @@ def lawnmower_pair_arrays(state: State, n_steps: int, area: Area, actions: Seque
                 move = _Moves(area, actions, step_len)
             path = _search(state, n_steps, area, actions, step_len, s, move, fail, None)
             got = np.array(path, dtype=float).reshape(-1, 3)
-        out.append(got)
+        out.append((got, np.ascontiguousarray(got[:, 1:3])))
     return out

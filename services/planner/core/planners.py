@@ -42,6 +42,11 @@ unless the planner is built with `fantasize_root=False`.
 
 Budget: `Budget(iterations=…, seconds=…, deadline=…, now=…)`; the wall clock only through
 the `now` callable, so the core stays pure. Default: iterations only (deterministic).
+
+Speed (same results): feasible moves and lawnmower pairs come from the compiled kernels of
+`fastgeom` (bit-for-bit the reference computations) and are cached per planner; a
+lawnmower is kept as an array (`_Path`) whose points go to the objective directly, and is
+turned into `State`s only when it becomes part of a result.
 """
 
 from __future__ import annotations
@@ -58,7 +63,7 @@ from numpy.typing import NDArray
 from common.area import Area
 from services.planner.core import fastgeom
 from services.planner.core.dynamics import State, as_state, path_points, step, wrap_heading
-from services.planner.core.lawnmower import lawnmower_pair_arrays, turn_actions
+from services.planner.core.lawnmower import lawnmower_pair_points, turn_actions
 
 NEG_INF = float("-inf")
 
@@ -79,7 +84,7 @@ class Budget:
     in now()'s time base) or `seconds` after the start of `plan`, whichever comes first.
     At least one limit; the time limits need `now` (e.g. time.monotonic)."""
 
-    iterations: int | None = 300
+    iterations: int | None = 2000
     seconds: float | None = None
     deadline: float | None = None
     now: Callable[[], float] | None = None
@@ -137,7 +142,7 @@ class PlannerConfig:
     horizon: int = 5
     step: float = 30.0
     actions_deg: tuple[float, ...] = (-90.0, -45.0, -15.0, 0.0, 15.0, 45.0, 90.0)
-    budget: int = 300
+    budget: int = 2000      # bench: median epoch ~0.5 s, value ~0.99 of the exhaustive optimum
     exploration: float = 0.7
     deadline_s: float | None = None
     fantasize_root: bool = True
@@ -177,9 +182,9 @@ class _Path:
 
     __slots__ = ("arr", "pts", "_states")
 
-    def __init__(self, arr: NDArray[np.float64]) -> None:
+    def __init__(self, arr: NDArray[np.float64], pts: NDArray[np.float64]) -> None:
         self.arr = arr
-        self.pts = np.ascontiguousarray(arr[:, 1:3])
+        self.pts = pts
         self._states: list[State] | None = None
 
     def __len__(self) -> int:
@@ -236,8 +241,8 @@ class _Geometry:
         key = (s, steps)
         got = self._pairs.get(key)
         if got is None:
-            got = [_Path(p) for p in
-                   lawnmower_pair_arrays(s, steps, self.area, self.actions, self.step_len)]
+            got = [_Path(a, p) for a, p in
+                   lawnmower_pair_points(s, steps, self.area, self.actions, self.step_len)]
             self._pairs.put(key, got)
         else:
             self._pairs.move_to_end(key)
