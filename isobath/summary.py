@@ -72,6 +72,32 @@ def hypotheses(epochs: list[Any]) -> tuple[bool, list[dict[str, Any]]]:
     return not fails, fails
 
 
+def accuracy_by_step(cfg: dict[str, Any], f: Any, snap: Any, terrain: Terrain,
+                     every: int | None = None) -> list[dict[str, Any]]:
+    """Isobath accuracy of the map as it was after step k (samples with t ≤ its arrival),
+    at about 20 steps of the mission, and at the end."""
+    bounds = [f.bounds[k] for k in sorted(f.bounds)]
+    if not bounds or snap.times is None:
+        return []
+    n = len(bounds)
+    every = every or max(1, n // 20)
+    picks = sorted({k for k in range(every - 1, n, every)} | {n - 1})
+    times = np.asarray(snap.times)
+    out = []
+    truth = None
+    for k in picks:
+        m = int(np.searchsorted(times, bounds[k].t, side="right"))
+        g = posterior_grid(cfg, np.asarray(snap.points)[:m], np.asarray(snap.depths)[:m],
+                           times[:m])
+        if truth is None:
+            truth = true_grid(terrain, g["north"], g["east"])
+        acc = isobath_accuracy(g["north"], g["east"], g["mean"], truth,
+                               cfg["mission"]["level"], g["mask"])
+        out.append({"step": k + 1, "within_10m": acc["within_10m"],
+                    "mean_distance_m": acc["mean_distance_m"], "f1": acc["f1"]})
+    return out
+
+
 def build_summary(cfg: dict[str, Any], f: Any, snap: Any, terrain_path: Path,
                   mission_wall_s: float, exit_codes: dict[str, Any]) -> dict[str, Any]:
     steps = cfg["mission"]["steps"]
@@ -106,6 +132,7 @@ def build_summary(cfg: dict[str, Any], f: Any, snap: Any, terrain_path: Path,
         "samples": int(snap.seq),
         "distance_m": distance,
         "isobath": acc,
+        "isobath_by_step": accuracy_by_step(cfg, f, snap, terrain),
         "segments": len({s.seq for s in f.segments}),
         "mission_wall_s": mission_wall_s,
         "exit_codes": exit_codes,
@@ -137,7 +164,7 @@ def write_outputs(out: Path, cfg: dict[str, Any], summary: dict[str, Any], f: An
         bounds=[{k: getattr(b, k) for k in ("step", "realized_reward", "cumulative_reward",
                                             "bound_to_go", "certified_bound")}
                 for b in (f.bounds[k] for k in sorted(f.bounds))],
-        accuracy_by_step=None,
+        accuracy_by_step=summary.get("isobath_by_step") or None,
     )
     write_report(out, data)
 

@@ -52,6 +52,13 @@ def test_lockstep_is_reproducible_and_equals_in_process(tmp_path, planner, steps
     s2 = json.loads((out2 / "summary.json").read_text())
     assert s1["cumulative_reward"] == s2["cumulative_reward"]
     assert s1["samples"] == s2["samples"]
+    if planner == "mcts-tr":   # Prop. 4.2's hypotheses, from the epoch records
+        assert s1["hypotheses_held"] and s2["hypotheses_held"]
+        for k in range(steps):
+            e = ep1[k]
+            assert e["chosen_value"] >= e["lawnmower_value"] - 1e-9
+            if e.get("remainder_value") is not None:
+                assert e["chosen_value"] >= e["remainder_value"] - 1e-9
 
     res = InProcessMission(mcfg.load(cfg_file)).run()
     for e in res["epochs"]:

@@ -34,6 +34,8 @@ def test_short_lockstep_mission_writes_the_mission_folder(tmp_path):
     assert len(s["lower_bound_to_go"]) == steps + 1 and s["lower_bound_to_go"][-1] == 0.0
     assert s["initial_bound"] == s["lower_bound_to_go"][0]
     assert s["certified_bound"] >= s["initial_bound"]
+    assert s["hypotheses_held"] is True and s["hypothesis_failures"] == []
+    assert s["isobath_by_step"] and s["isobath_by_step"][-1]["step"] == steps
     assert s["soundings"]["published"] == s["soundings"]["ingested"] > 0
     assert s["samples"] > 0 and s["distance_m"] > 0.8 * steps * 30.0
     assert set(s["isobath"]) >= {"level", "f1", "mean_distance_m", "within_10m"}
