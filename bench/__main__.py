@@ -27,7 +27,9 @@ def main(argv: list[str]) -> int:
         print(f"\n=== bench {n} ===", flush=True)
         t0 = time.perf_counter()
         mod = importlib.import_module(BENCHES[n])
-        rc = mod.main([]) if hasattr(mod, "main") else 0
+        import inspect
+        fn = mod.main
+        rc = fn([]) if inspect.signature(fn).parameters else fn()
         print(f"=== {n} done in {time.perf_counter() - t0:.1f} s ===", flush=True)
         if rc:
             failed.append(n)
