@@ -29,7 +29,11 @@ def main(argv: list[str]) -> int:
         mod = importlib.import_module(BENCHES[n])
         import inspect
         fn = mod.main
-        rc = fn([]) if inspect.signature(fn).parameters else fn()
+        saved, sys.argv = sys.argv, [BENCHES[n]]   # benches parse their own (empty) argv
+        try:
+            rc = fn([]) if inspect.signature(fn).parameters else fn()
+        finally:
+            sys.argv = saved
         print(f"=== {n} done in {time.perf_counter() - t0:.1f} s ===", flush=True)
         if rc:
             failed.append(n)
