@@ -326,6 +326,7 @@ class SimVehicleServer:
 
     # -- the clock ------------------------------------------------------------------------
     def run_physics(self) -> None:
+        self._started = False
         wall0 = time.monotonic()
         t0 = self.model.t
         while not self._closing.is_set():
@@ -336,6 +337,13 @@ class SimVehicleServer:
                         self._lock.wait(0.05)
                         continue
                 else:
+                    if self._active is None and not self._queue and not self._started:
+                        # the mission has not begun: the vehicle waits at its start (the
+                        # clock starts with the first segment)
+                        self._lock.wait(0.05)
+                        wall0, t0 = time.monotonic(), self.model.t
+                        continue
+                    self._started = True
                     self._realtime_supervise()
                 self._advance()
                 if self._link_drops and self.model.t >= self._link_drops[0][0]:
