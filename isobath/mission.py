@@ -23,10 +23,14 @@ from isobath import procs
 from isobath.summary import build_summary, write_outputs
 from proto import keys
 from proto import messages as msg
+from services.planner.node import query_records
 
 REPO = procs.REPO
 DEFAULT_CONFIG = REPO / "configs" / "claytor.toml"
 MAX_RESTARTS = 3
+# no new bound for this long (wall): ask the planner for the records we may have missed
+RECONCILE_S = 3.0
+RESTART_READY_S = 60.0
 
 
 def resolve_config(args: Any) -> dict[str, Any]:
@@ -72,6 +76,7 @@ class Follower:
         self.watermark: msg.Watermark | None = None
         self.segments: list[msg.Segment] = []
         self.rejected = 0
+        self.recovered = 0
         self.subs = [session.declare_subscriber(k, self._cb) for k in (
             keys.plan_epoch(vehicle), keys.plan_bound(vehicle), keys.vehicle_event(vehicle),
             keys.nav(vehicle), keys.soundings(vehicle), keys.map_watermark(vehicle),
@@ -113,6 +118,41 @@ class Follower:
                 key, payload = self.q.get_nowait()
             except queue.Empty:
                 return
+
+    def reconcile(self, session: zenoh.Session) -> int:
+        """Fill epochs, bounds and segments this session missed (a put made while a link
+        was being re-established reaches nobody) from the planner's own record of them.
+        Returns how many were missing; 0 also when the planner did not answer."""
+        try:
+            rec = query_records(session, self.vehicle)
+        except Exception as ex:
+            print(f"\nwarning: planner records query failed: {ex}", file=sys.stderr)
+            return 0
+        if rec is None:
+            return 0
+        n = 0
+        seen = {s.seq for s in self.segments}
+        for p in rec["epochs"]:
+            e = msg.Epoch.decode(p)
+            if e.step not in self.epochs:
+                self.epochs[e.step] = e
+                n += 1
+        for p in rec["bounds"]:
+            b = msg.Bound.decode(p)
+            if b.step not in self.bounds:
+                self.bounds[b.step] = b
+                n += 1
+        for p in rec["segments"]:
+            sg = msg.Segment.decode(p)
+            if sg.seq not in seen:
+                self.segments.append(sg)
+                seen.add(sg.seq)
+                n += 1
+        if n:
+            self.recovered += n
+            print(f"\nwarning: {n} planner records missed on the bus, recovered from the "
+                  f"planner", file=sys.stderr)
+        return n
 
     def close(self) -> None:
         for s in self.subs:
@@ -156,6 +196,12 @@ def run(args: Any) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if not cfg["mapping"]["journal"]:
         cfg["mapping"]["journal"] = str(out / "mapping.journal")
+    # a new mission in a used folder: its services' state files belong to the old one (a
+    # restarted service would resume that mission)
+    for stale in (out / "planner.state", Path(cfg["mapping"]["journal"])):
+        if stale.parent == out and stale.exists():
+            print(f"warning: removing {stale} (left by an earlier mission)", file=sys.stderr)
+            stale.unlink()
     cfg_path = out / "mission.toml"
     cfg_path.write_text(mcfg.dumps(cfg))
     router_port, sim_port = procs.free_port(), procs.free_port()
@@ -178,28 +224,48 @@ def run(args: Any) -> int:
             last_line = 0.0
             tty = sys.stderr.isatty()
             period = 0.5 if tty else 10.0     # a log file gets a line every 10 s
+            n_bounds, last_new, last_rec = 0, time.monotonic(), time.monotonic()
+            restarting: dict[str, float] = {}     # restarted, liveliness not seen yet
             while len(follower.bounds) < steps:
                 follower.drain(0.2)
+                now = time.monotonic()
+                if len(follower.bounds) != n_bounds:
+                    n_bounds, last_new = len(follower.bounds), now
+                elif now - last_new > RECONCILE_S and now - last_rec > RECONCILE_S:
+                    last_rec = now
+                    follower.reconcile(session)
                 if time.monotonic() - last_line > period:
                     line = progress(follower, steps, wall0)
                     sys.stderr.write(line if tty else line.lstrip("\r") + "\n")
                     sys.stderr.flush()
                     last_line = time.monotonic()
-                for d in ps.dead():
-                    # the supervisor: a crashed service is restarted and catches up
+                # the supervisor: a crashed service is restarted and catches up. The router
+                # first (services started after it rely on it for discovery); never blocked
+                # waiting for one restart while another service is down
+                for d in sorted(ps.dead(), key=lambda p: p.name != "router"):
                     if d.restarts >= MAX_RESTARTS:
                         raise RuntimeError(f"{d.name} died {d.restarts + 1} times (exit "
                                            f"{d.popen.returncode}):\n{d.tail()}")
                     print(f"\nwarning: {d.name} died (exit {d.popen.returncode}); restarting",
                           file=sys.stderr)
                     ps.restart(d.name)
-                    live.wait(d.name, 60, ps)
+                    restarting[d.name] = time.monotonic() + RESTART_READY_S
                     (out / "pids.json").write_text(json.dumps(ps.pids()))
+                for name, deadline in list(restarting.items()):
+                    if live.alive(name):
+                        del restarting[name]
+                    elif time.monotonic() > deadline:
+                        raise TimeoutError(f"{name} restarted but not up after "
+                                           f"{RESTART_READY_S:.0f} s:\n{ps.procs[name].tail()}")
                 if time.monotonic() - wall0 > timeout:
                     raise TimeoutError(f"mission not complete after {timeout:.0f} s")
             sys.stderr.write(progress(follower, steps, wall0).lstrip("" if tty else "\r") + "\n")
+            for name, deadline in restarting.items():   # the snapshot needs mapping up
+                live.wait(name, max(1.0, deadline - time.monotonic()), ps)
             snap = snapshot(session, vehicle)
             follower.drain(0.5)
+            if len(follower.epochs) < steps or len({sg.seq for sg in follower.segments}) < steps:
+                follower.reconcile(session)
             ok = True
         except (RuntimeError, TimeoutError) as e:
             print(f"\nerror: {e}", file=sys.stderr)

@@ -22,6 +22,8 @@ import zenoh
 from proto import keys
 
 REPO = Path(__file__).resolve().parent.parent
+#: the planner's state journal (services/planner/node.py reads it)
+PLANNER_STATE_ENV = "ISOBATH_PLANNER_STATE"
 
 
 def free_port() -> int:
@@ -49,6 +51,7 @@ class Proc:
     module: str = ""
     args: list[str] = field(default_factory=list)
     restarts: int = 0
+    env: dict[str, str] = field(default_factory=dict)
 
     def alive(self) -> bool:
         return self.popen.poll() is None
@@ -69,20 +72,25 @@ class ProcessSet:
     procs: dict[str, Proc] = field(default_factory=dict)
     env: dict[str, str] = field(default_factory=dict)
 
-    def start(self, name: str, module: str, args: list[str]) -> Proc:
+    def start(self, name: str, module: str, args: list[str],
+              env: dict[str, str] | None = None) -> Proc:
+        """Start `python -m module args`; `env` is added to this process's environment
+        (and kept for a restart)."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         path = self.log_dir / f"{name}.log"
         f = open(path, "ab")
-        env = dict(os.environ)
-        env["PYTHONUNBUFFERED"] = "1"
-        env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-        env.update(self.env)
+        full_env = dict(os.environ)
+        full_env["PYTHONUNBUFFERED"] = "1"
+        full_env["PYTHONPATH"] = str(REPO) + os.pathsep + full_env.get("PYTHONPATH", "")
+        penv = dict(env or {})
+        full_env.update(self.env)
+        full_env.update(penv)
         p = subprocess.Popen([sys.executable, "-m", module, *args], stdout=f,
                              stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                             start_new_session=True, env=env, cwd=str(REPO))
+                             start_new_session=True, env=full_env, cwd=str(REPO))
         old = self.procs.get(name)
         proc = Proc(name, p, path, f, module, list(args),
-                    restarts=(old.restarts + 1) if old is not None else 0)
+                    restarts=(old.restarts + 1) if old is not None else 0, env=penv)
         self.procs[name] = proc
         return proc
 
@@ -91,7 +99,7 @@ class ProcessSet:
         old = self.procs[name]
         if old.log_file:
             old.log_file.close()
-        return self.start(name, old.module, old.args)
+        return self.start(name, old.module, old.args, old.env)
 
     def pids(self) -> dict[str, int]:
         return {n: p.popen.pid for n, p in self.procs.items()}
@@ -196,20 +204,22 @@ def start_stack(ps: ProcessSet, config: Path, *, router_port: int, sim_port: int
         ps.start("logger", "services.logger", service_args(config, router,
                                                            ["--out", str(out_dir)]))
         live.wait("logger", timeout, ps)
-    order: list[tuple[str, str, list[str]]] = []
+    order: list[tuple[str, str, list[str], dict[str, str]]] = []
     for s in services:
         if s == "gateway":
             if with_sim:
-                order.append(("sim", "sim", ["--listen-tcp", f"127.0.0.1:{sim_port}"]))
+                order.append(("sim", "sim", ["--listen-tcp", f"127.0.0.1:{sim_port}"], {}))
             order.append(("gateway", "services.gateway", ["--vehicle",
-                                                           f"127.0.0.1:{sim_port}"]))
+                                                           f"127.0.0.1:{sim_port}"], {}))
         elif s == "planner":
+            # the planner's state journal lives in the mission folder (a restart resumes)
             order.append(("planner", "services.planner",
-                          ["--planner", planner] if planner else []))
+                          ["--planner", planner] if planner else [],
+                          {PLANNER_STATE_ENV: str(out_dir / "planner.state")}))
         else:
-            order.append((s, f"services.{s}", []))
-    for name, module, extra in order:
-        ps.start(name, module, service_args(config, router, extra))
+            order.append((s, f"services.{s}", [], {}))
+    for name, module, extra, env in order:
+        ps.start(name, module, service_args(config, router, extra), env)
         live.wait(name, timeout, ps)
 
 

@@ -39,6 +39,16 @@ def soundings_history(v: str = DEFAULT_VEHICLE) -> str:
     return f"{root(v)}/soundings/history"
 
 
+def log_recent(v: str = DEFAULT_VEHICLE) -> str:
+    """Queryable of the logger: the recent past of some keys, for a restarted service."""
+    return f"{root(v)}/log/recent"
+
+
+def plan_records(v: str = DEFAULT_VEHICLE) -> str:
+    """Queryable of the planner: its epochs, bounds and segments so far."""
+    return f"{root(v)}/plan/records"
+
+
 def map_samples(v: str = DEFAULT_VEHICLE) -> str:
     return f"{root(v)}/map/samples"
 
@@ -87,6 +97,11 @@ def vehicle_streams(v: str = DEFAULT_VEHICLE) -> str:
 def map_streams(v: str = DEFAULT_VEHICLE) -> str:
     """`auv/V/map/*`: covers samples and watermark with one subscriber (kept in order)."""
     return f"{root(v)}/map/*"
+
+
+def plan_streams(v: str = DEFAULT_VEHICLE) -> str:
+    """`auv/V/plan/*`: covers epoch and segment with one subscriber (kept in order)."""
+    return f"{root(v)}/plan/*"
 
 
 def health(service: str, v: str = DEFAULT_VEHICLE) -> str:

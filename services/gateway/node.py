@@ -92,7 +92,7 @@ class GatewayNode:
         self.pub_dvl = rt.publisher(keys.dvl(v))
         self.pub_event = rt.publisher(keys.vehicle_event(v))
         # one subscriber: an epoch (the contingency) arrives before the segment after it
-        rt.subscribe_ordered(f"{keys.root(v)}/plan/*", {keys.plan_epoch(v): self.on_epoch,
+        rt.subscribe_ordered(keys.plan_streams(v), {keys.plan_epoch(v): self.on_epoch,
                                                         keys.plan_segment(v): self.on_segment})
         self._thread = threading.Thread(target=self._io, name="vehicle-link", daemon=True)
         self._thread.start()

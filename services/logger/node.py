@@ -1,16 +1,54 @@
-"""Logger node: records every key under auv/** to MCAP with the raw msgpack payloads."""
+"""Logger node: records every key under auv/** to MCAP with the raw msgpack payloads, and
+answers "what did I miss?" for services that were dead or frozen.
+
+The flight recorder is the one process that sees everything, so it also keeps the recent
+past in memory and serves it on `auv/V/log/recent` (`recent_key`):
+
+- request (msgpack map, optional fields): `{"v": 1, "keys": [key, ...], "since": t,
+  "last": [key, ...]}` — the recorded payloads on `keys` with vehicle time `t >= since`, in
+  the order they were recorded, and the latest payload recorded on each key of `last`;
+- reply (msgpack map): `{"v": 1, "items": [[key, payload], ...], "last": {key: payload},
+  "complete": bool}` — `complete` is False when the ring has already forgotten part of
+  what was asked (older than its capacity).
+
+The rings hold the vehicle's streams (nav, dvl: ~55 min at 10 Hz) and the mission's record
+(vehicle events, plan segments, epochs and bounds). A restarted logger reloads them from
+the log files already in its folder (the newest first, up to RELOAD_MAX_BYTES), so what it
+recorded before a crash is still served; what was published while it was down is not
+(measured: a kill -9 and restart leaves a hole of about a second in the log).
+Used by a restarted navigation (to rebuild its soundings and history) and by a planner
+that was restarted or frozen past its zenoh lease (arrivals, watermark).
+"""
 
 from __future__ import annotations
 
+import collections
+import logging
+import math
 import time
 from pathlib import Path
 from typing import Any
 
 import msgpack
+import zenoh
 
+from common import bus
 from common.bus import Runtime
 from proto import keys
-from services.logger.core.recorder import McapRecorder
+from services.logger.core.recorder import McapRecorder, log_files, read_log
+
+log = logging.getLogger("isobath.logger")
+
+#: nav + dvl kept for catch-up: 2 × 32768 messages (the navigation history's length)
+VEHICLE_RING = 2 * 32768 + 1024
+#: events, segments, epochs, bounds kept (a few per step)
+MISSION_RING = 100_000
+#: a restarted logger reloads at most this much of its earlier log files (~7 MB/s)
+RELOAD_MAX_BYTES = 64 * 1024 * 1024
+
+
+def recent_key(v: str = keys.DEFAULT_VEHICLE) -> str:
+    return keys.log_recent(v)
 
 
 def vehicle_time_ns(payload: bytes) -> int | None:
@@ -25,22 +63,156 @@ def vehicle_time_ns(payload: bytes) -> int | None:
     return None
 
 
+class Ring:
+    """Recorded (index, key, t, payload) of some keys, bounded; remembers what it forgot."""
+
+    def __init__(self, maxlen: int) -> None:
+        self.items: collections.deque[tuple[int, str, float, bytes]] = collections.deque()
+        self.maxlen = maxlen
+        self.forgot_t = -math.inf          # the latest vehicle time dropped for room
+
+    def add(self, index: int, key: str, t: float, payload: bytes) -> None:
+        self.items.append((index, key, t, payload))
+        while len(self.items) > self.maxlen:
+            self.forgot_t = max(self.forgot_t, self.items.popleft()[2])
+
+
+class Recent:
+    """The in-memory recent past behind `auv/V/log/recent` (pure: no zenoh, no clock)."""
+
+    def __init__(self, vehicle: str, vehicle_ring: int = VEHICLE_RING,
+                 mission_ring: int = MISSION_RING) -> None:
+        v = vehicle
+        self.rings: dict[str, Ring] = {}
+        vr, mr = Ring(vehicle_ring), Ring(mission_ring)
+        for k in (keys.nav(v), keys.dvl(v)):
+            self.rings[k] = vr
+        for k in (keys.vehicle_event(v), keys.plan_segment(v), keys.plan_epoch(v),
+                  keys.plan_bound(v)):
+            self.rings[k] = mr
+        self.last: dict[str, bytes] = {}
+        self.n = 0
+
+    def add(self, key: str, payload: bytes, t_ns: int | None) -> None:
+        self.n += 1
+        self.last[key] = payload
+        ring = self.rings.get(key)
+        if ring is not None:
+            ring.add(self.n, key, t_ns / 1e9 if t_ns is not None else -math.inf, payload)
+
+    def query(self, want: list[str], since: float, last: list[str]) -> dict[str, Any]:
+        rings = {id(self.rings[k]): self.rings[k] for k in want if k in self.rings}
+        wanted = set(want)
+        items: list[tuple[int, str, bytes]] = []
+        complete = all(k in self.rings for k in want)
+        for ring in rings.values():
+            complete = complete and ring.forgot_t < since
+            items.extend((i, k, p) for i, k, t, p in ring.items if k in wanted and t >= since)
+        items.sort(key=lambda x: x[0])
+        return {"v": 1, "items": [[k, p] for _, k, p in items],
+                "last": {k: self.last[k] for k in last if k in self.last},
+                "complete": bool(complete)}
+
+
+def parse_request(payload: bytes | None) -> tuple[list[str], float, list[str]]:
+    """(keys, since, last) of a `log/recent` query payload; ValueError if malformed."""
+    if not payload:
+        return [], -math.inf, []
+    try:
+        m = msgpack.unpackb(payload, raw=False)
+    except Exception as e:
+        raise ValueError(f"log/recent request: not msgpack ({e})") from None
+    if not isinstance(m, dict):
+        raise ValueError("log/recent request: expected a map")
+    want, last = m.get("keys", []), m.get("last", [])
+    since = m.get("since", -math.inf)
+    if not (isinstance(want, list) and all(isinstance(k, str) for k in want)
+            and isinstance(last, list) and all(isinstance(k, str) for k in last)):
+        raise ValueError("log/recent request: keys and last must be lists of strings")
+    if since is None:
+        since = -math.inf
+    if isinstance(since, bool) or not isinstance(since, (int, float)) or math.isnan(since):
+        raise ValueError(f"log/recent request: since must be a number, got {since!r}")
+    return want, float(since), last
+
+
+def query_recent(session: zenoh.Session, vehicle: str, want: list[str], since: float = -math.inf,
+                 last: list[str] | None = None, timeout: float = 2.0) -> dict[str, Any] | None:
+    """Ask the logger (blocking); None when no logger answered."""
+    req = msgpack.packb({"v": 1, "keys": want, "since": since, "last": last or []},
+                        use_bin_type=True)
+    for r in session.get(recent_key(vehicle), payload=req, timeout=timeout):
+        if r.ok is not None:
+            return decode_reply(r.ok.payload.to_bytes())
+    return None
+
+
+def decode_reply(payload: bytes) -> dict[str, Any]:
+    m = msgpack.unpackb(payload, raw=False)
+    if not isinstance(m, dict) or not isinstance(m.get("items"), list):
+        raise ValueError("log/recent reply: malformed")
+    return m
+
+
 class LoggerNode:
     def __init__(self, cfg: dict[str, Any], out_dir: Path, base_name: str = "log") -> None:
         lg = cfg.get("logger", {})
+        self.vehicle = cfg.get("mission", {}).get("vehicle", keys.DEFAULT_VEHICLE)
+        self.recent = Recent(self.vehicle)
+        self.counters: dict[str, int] = {}
+        # earlier files (a restart): listed before the recorder opens its own new file
+        self._earlier = log_files(out_dir, base_name) if Path(out_dir).is_dir() else []
         self.rec = McapRecorder(out_dir, base_name=base_name,
                                 chunk_size=int(lg.get("chunk_size", 32768)),
                                 fsync_period=float(lg.get("fsync_period_s", 0.5)),
                                 max_bytes=int(lg.get("max_bytes", 512 * 1024 * 1024)))
-        self.counters: dict[str, int] = {}
+
+    def _reload(self) -> None:
+        """A restart: the rings again from what this folder's earlier log files hold.
+        Runs in `start` after subscribing: live messages wait in the inbox meanwhile (their
+        MCAP log_time is when they are written, up to the reload's duration late)."""
+        files, size = [], 0
+        for f in reversed(self._earlier):
+            size += f.stat().st_size
+            if size > RELOAD_MAX_BYTES:
+                break
+            files.insert(0, f)
+        n = 0
+        for f in files:
+            for key, payload, _, _ in read_log(f):
+                t_ns = vehicle_time_ns(payload) if key in self.recent.rings else None
+                self.recent.add(key, payload, t_ns)
+                n += 1
+        if n:
+            self.counters["reloaded"] = n
+            log.info("reloaded %d recorded messages from %d earlier log files", n, len(files))
 
     def start(self, rt: Runtime) -> None:
         self.rt = rt
         rt.subscribe(keys.all_keys(), self.on_sample)
+        self._reload()
+        rt.queryable(recent_key(self.vehicle), self.on_recent)
 
     def on_sample(self, key: str, payload: bytes) -> None:
-        self.rec.write(key, payload, time.time_ns(), vehicle_time_ns(payload), time.monotonic())
+        t_ns = vehicle_time_ns(payload)
+        self.rec.write(key, payload, time.time_ns(), t_ns, time.monotonic())
+        self.recent.add(key, payload, t_ns)
         self.counters["recorded"] = self.counters.get("recorded", 0) + 1
+
+    def on_recent(self, q: zenoh.Query) -> None:
+        try:
+            want, since, last = parse_request(q.payload.to_bytes() if q.payload else None)
+        except ValueError as e:
+            self.counters["rejected.log_request"] = \
+                self.counters.get("rejected.log_request", 0) + 1
+            bus.reply_error(q, str(e))
+            return
+        out = self.recent.query(want, since, last)
+        self.counters["queries"] = self.counters.get("queries", 0) + 1
+        try:
+            q.reply(q.key_expr, msgpack.packb(out, use_bin_type=True))
+        finally:
+            q.drop()
 
     def tick(self) -> None:
         self.rec.tick(time.monotonic())

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -35,7 +36,7 @@ TRIGGER_EPOCH = 3          # inject once the planner has published this epoch
 STOP_S = 10.0              # SIGSTOP duration (well past the 2 s zenoh lease)
 V = "auv/690"
 
-# name -> (service, how)
+# name -> (service[s], how); every case ends with one restart of each service named
 FAULTS: dict[str, tuple[str, str]] = {
     "kill-mapping": ("mapping", "kill"),
     "kill-planner": ("planner", "kill"),
@@ -44,6 +45,8 @@ FAULTS: dict[str, tuple[str, str]] = {
     "kill-logger": ("logger", "kill"),
     "kill-router": ("router", "kill"),
     "stop-planner": ("planner", "stop"),
+    # a service restarted while the router is gone: the supervisor restarts the router first
+    "kill-router+mapping": ("router,mapping", "kill"),
 }
 
 RESULTS: list[dict[str, Any]] = []
@@ -103,6 +106,35 @@ def largest_log_gap_s(log: dict, key: str) -> float:
     return max(np.diff(ts) / 1e9) if len(ts) > 1 else 0.0
 
 
+LOG_LINES = [  # what the services said about their recovery (from logs/<service>.log)
+    (r"state \S+: (\d+) epochs, (\d+) arrivals, (\d+) bounds restored",
+     "planner journal restored {0} epochs, {1} arrivals, {2} bounds", lambda g: g[0] != "0"),
+    (r"recovered (\d+) vehicle events from the logger", "planner got {0} missed events from "
+     "the logger", None),
+    (r"work loop stalled for ([\d.]+) s", "planner saw its loop stalled {0} s", None),
+    (r"re-linked after the stall", "planner held publishing until re-linked", None),
+    (r"stalled ([\d.]+) s, past the zenoh lease: exiting", "planner exited to be restarted "
+     "(stalled {0} s)", None),
+    (r"replayed (\d+) nav/dvl messages from the logger \(from t=([-\d.]+)\); (\d+) batches",
+     "navigation replayed {0} nav/dvl msgs from the logger, republished {2} batches",
+     lambda g: g[0] != "0"),
+    (r"caught up (\d+) batches from navigation's history", "mapping caught up {0} batches",
+     None),
+    (r"journal \S+: (\d+) samples", "mapping journal held {0} samples", lambda g: g[0] != "0"),
+    (r"reloaded (\d+) recorded messages", "logger reloaded {0} msgs from its files", None),
+]
+
+
+def service_log_lines(out: Path) -> list[str]:
+    text = "\n".join(p.read_text(errors="replace") for p in sorted((out / "logs").glob("*.log")))
+    found = []
+    for pat, fmt_, keep in LOG_LINES:
+        for m in re.finditer(pat, text):
+            if keep is None or keep(m.groups()):
+                found.append(fmt_.format(*m.groups()))
+    return found
+
+
 def check_segments(log: dict, *, complete_log: bool = True) -> dict[str, Any]:
     """No segment sent twice or stale, each step driven once, from the log and counters."""
     segs = [m for _, m in log[f"{V}/plan/segment"]]
@@ -112,14 +144,26 @@ def check_segments(log: dict, *, complete_log: bool = True) -> dict[str, Any]:
         assert by_seq.setdefault(m["seq"], m) == m, f"segment seq {m['seq']} reused"
     seqs = sorted(by_seq)
     steps = [by_seq[q]["step"] for q in seqs]
-    assert steps == list(range(STEPS)), f"steps per seq {steps}: a step planned twice"
+    if complete_log:
+        assert steps == list(range(STEPS)), f"steps per seq {steps}: a step planned twice"
+    else:   # the logger's own outage is a hole in the log
+        assert steps == sorted(set(steps)) and set(steps) <= set(range(STEPS)), steps
     events = [m for _, m in log[f"{V}/vehicle/event"]]
-    reached = [m["seq"] for m in events if m["kind"] == "segment_reached"]
-    assert len(reached) == len(set(reached)), f"segment_reached twice: {reached}"
+    reached_msgs = [m for m in events if m["kind"] == "segment_reached"]
+    # a restarted gateway hands on again the frames its predecessor had published but
+    # not yet acknowledged (proto/LINK.md): the same arrival twice, byte for byte — a
+    # duplicate report, not a segment driven twice. Distinct arrivals must be unique.
+    arrivals: list[tuple] = []
+    for m in reached_msgs:
+        a = (m["seq"], m["t"], m.get("north"), m.get("east"))
+        if a not in arrivals:
+            arrivals.append(a)
+    reached = [a[0] for a in arrivals]
+    assert len(reached) == len(set(reached)), f"a segment reached twice: {arrivals}"
     if complete_log:
         assert reached == seqs, (reached, seqs)
     else:
-        assert set(reached) <= set(seqs) and reached == sorted(reached)
+        assert reached == sorted(reached) and set(reached) <= set(range(1, STEPS + 1))
     rejected = [m for m in events if m["kind"] == "segment_rejected"]
     assert not rejected, rejected
     assert not [m for m in events if m["kind"] == "contingency"]
@@ -128,7 +172,8 @@ def check_segments(log: dict, *, complete_log: bool = True) -> dict[str, Any]:
     assert sim.get("segment_rejected", 0) == 0, sim        # nothing stale or out of area
     for gw in counters_by_pid(log, "gateway"):
         assert gw.get("segment_stale", 0) == 0, gw
-    return {"segments_published": len(segs), "sim": sim}
+    return {"segments_published": len(segs), "sim": sim,
+            "reached_duplicates": len(reached_msgs) - len(arrivals)}
 
 
 @pytest.fixture(scope="module")
@@ -164,11 +209,13 @@ def test_fault_mid_mission(runs, fault):
         wait_for(lambda: pids_file.exists() and planner_log.exists()
                  and f"epoch {TRIGGER_EPOCH}:" in planner_log.read_text(errors="replace"),
                  120, f"epoch {TRIGGER_EPOCH}")
-        pid = json.loads(pids_file.read_text())[service]
+        pids = json.loads(pids_file.read_text())
+        pid = pids[service.split(",")[0]]
         t_fault_ns = time.time_ns()
         if how == "kill":
-            os.kill(pid, signal.SIGKILL)
-            injected = f"kill -9 {service} after epoch {TRIGGER_EPOCH}"
+            for name in service.split(","):
+                os.kill(pids[name], signal.SIGKILL)
+            injected = f"kill -9 {' and '.join(service.split(','))} after epoch {TRIGGER_EPOCH}"
         else:
             os.kill(pid, signal.SIGSTOP)
             time.sleep(STOP_S)           # the fault itself: frozen this long
@@ -183,11 +230,10 @@ def test_fault_mid_mission(runs, fault):
 
     sa = json.loads((clean / "summary.json").read_text())
     sb = json.loads((out / "summary.json").read_text())
-    if how == "kill":
-        assert f"{service} died" in err
-        assert sb["restarts"] == {service: 1}, sb["restarts"]
-    else:
-        assert sb["restarts"] == {}, sb["restarts"]
+    # a planner stalled past its zenoh lease exits to be restarted (services/planner/node.py)
+    for name in service.split(","):
+        assert f"{name} died" in err
+    assert sb["restarts"] == {n: 1 for n in service.split(",")}, sb["restarts"]
     # no retained sample lost: the same samples with the same seqs as the fault-free run
     a, b = np.load(clean / "samples.npz"), np.load(out / "samples.npz")
     assert len(a["seqs"]) > 20
@@ -202,34 +248,48 @@ def test_fault_mid_mission(runs, fault):
     assert sb["lower_bound_to_go"] == sa["lower_bound_to_go"]
     assert sb["certified_bound"] == sa["certified_bound"]
 
+    recovered = sum(int(n) for n in re.findall(r"(\d+) planner records missed", err))
     log = read_bus_log(out)
     seg = check_segments(log, complete_log=service != "logger")
     sim, gw = seg["sim"], last_counters(log, "gateway")
     pl, mp = counters_by_pid(log, "planner"), counters_by_pid(log, "mapping")
     nav = counters_by_pid(log, "navigation")
-    gap = bus_gap_s(log, service, t_fault_ns) if service != "logger" else \
-        largest_log_gap_s(log, f"{V}/nav")
+    gap = largest_log_gap_s(log, f"{V}/nav")
     clean_log = read_bus_log(clean)
     lost_in_log = len(clean_log[f"{V}/nav"]) - len(log[f"{V}/nav"])
-    parts = [f"exit 0 in {wall:.1f} s (clean {clean_wall:.1f} s)",
+    def per_pid(name: str, cs: list[dict[str, int]], names: list[str]) -> str:
+        txt = [fmt(c, names) for c in cs]
+        if len(txt) > 1:
+            txt = [f"before: {txt[0] or '-'}", f"after restart: {txt[1] or '-'}"] + txt[2:]
+        return f"{name} " + " / ".join(txt) if any(t.split(": ")[-1] not in ("", "-")
+                                                    for t in txt) else ""
+    parts = [f"exit 0 in {wall:.1f} s (clean run {clean_wall:.1f} s)",
              f"restarts {sb['restarts'] or 'none'}",
-             (f"heartbeat gap on the bus {gap:.2f} s" if gap is not None else "")
-             if service != "logger" else f"log gap {gap:.2f} s, {lost_in_log} nav msgs "
-                                          f"missing from the log",
-             f"samples {sb['samples']} = clean, reward/bound = clean, hypotheses held",
-             f"plan/segment msgs {seg['segments_published']} for {STEPS} seqs",
-             "sim: " + fmt(sim, ["segment_accepted", "segment_duplicate", "connects",
-                                 "frames_resent"]),
-             "gateway: " + fmt(gw, ["rx_duplicates", "segment_held", "segments_sent",
-                                    "lseq_lost"]),
-             "planner: " + " | ".join(fmt(c, ["resyncs", "sample_gaps", "watermark_ahead",
-                                              "reconciles", "events_recovered",
-                                              "state_restored_epochs", "segment_republished",
-                                              "watermark_stalls", "loop_gaps"]) for c in pl),
-             "mapping: " + " | ".join(fmt(c, ["history_batches", "gaps", "batches_duplicate",
-                                              "history_incomplete"]) for c in mp),
-             "navigation: " + " | ".join(fmt(c, ["replayed_batches", "nav_duplicates",
-                                                 "dvl_duplicates", "replay_published"])
-                                         for c in nav)]
+             *([f"log gap {gap:.2f} s: {lost_in_log} of {len(clean_log[f'{V}/nav'])} nav "
+                f"msgs and {STEPS - len({m['seq'] for _, m in log[f'{V}/plan/segment']})} "
+                f"segments missing from the log"] if service == "logger" else
+               [f"{n} heartbeat absent {g:.2f} s" for n in service.split(",")
+                if (g := bus_gap_s(log, n, t_fault_ns)) is not None]),
+             f"samples {sb['samples']} identical, reward and bound identical, hypotheses held",
+             f"{seg['segments_published']} plan/segment msgs for {STEPS} seqs",
+             (f"{seg['reached_duplicates']} duplicate segment_reached reports"
+              if seg["reached_duplicates"] else ""),
+             (f"mission recovered {recovered} planner records it missed"
+              if recovered else ""),
+             *service_log_lines(out),
+             "sim " + fmt(sim, ["segment_accepted", "segment_duplicate", "segment_rejected",
+                                "connects", "frames_resent"]),
+             "gateway " + fmt(gw, ["rx_duplicates", "segment_held", "segments_sent",
+                                   "segment_stale", "lseq_lost"]),
+             per_pid("planner", pl, ["resyncs", "sample_gaps", "watermark_ahead",
+                                     "reconciles", "events_recovered", "state_restored_epochs",
+                                     "segment_republished", "watermark_stalls", "loop_gaps",
+                                     "relink_timeouts"]),
+             per_pid("mapping", mp, ["history_batches", "gaps", "batches_duplicate",
+                                     "history_incomplete"]),
+             per_pid("navigation", nav, ["replayed_messages", "replay_published",
+                                         "nav_duplicates", "dvl_duplicates",
+                                         "replay_incomplete"])]
     RESULTS.append({"fault": fault, "how": injected,
-                    "measured": "; ".join(x for x in parts if x and not x.endswith(": "))})
+                    "measured": "; ".join(x for x in parts if x and x.strip() not in
+                                          ("sim", "gateway"))})
