@@ -12,17 +12,11 @@ record and the file truncated there.
 from __future__ import annotations
 
 import os
-import struct
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import msgpack
-
-_LEN = struct.Struct(">I")
-_CRC = struct.Struct(">I")
-MAX_RECORD = 8 * 1024 * 1024
+from common.records import RecordFile
 
 
 @dataclass
@@ -38,63 +32,39 @@ class Loaded:
 class Journal:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.loaded = self._load()
-        self._f = open(self.path, "ab")
+        self._file = RecordFile(self.path)
+        self.loaded = self._aggregate(self._file.records, self._file.truncated_bytes)
+        self._file.records = []          # the aggregate is what is kept
         self.records = self.loaded.records
         self.fsyncs = 0
 
-    def _load(self) -> Loaded:
-        out = Loaded()
-        if not self.path.exists():
-            return out
-        data = self.path.read_bytes()
-        pos = 0
-        good = 0
-        while pos + 4 <= len(data):
-            (n,) = _LEN.unpack_from(data, pos)
-            end = pos + 4 + n + 4
-            if n == 0 or n > MAX_RECORD or end > len(data):
-                break
-            body = data[pos + 4:pos + 4 + n]
-            (crc,) = _CRC.unpack_from(data, pos + 4 + n)
-            if zlib.crc32(body) != crc:
-                break
+    @staticmethod
+    def _aggregate(records: list[dict[str, Any]], truncated: int) -> Loaded:
+        out = Loaded(truncated_bytes=truncated)
+        for rec in records:
             try:
-                rec = msgpack.unpackb(body, raw=False)
-                out.last_t, out.last_ping = float(rec["t"]), int(rec["ping"])
-                out.samples.extend(rec["samples"])
-                out.soundings += int(rec.get("n", 0))
-            except Exception:
-                break
+                t, ping = float(rec["t"]), int(rec["ping"])
+                samples = list(rec["samples"])
+                n = int(rec.get("n", 0))
+            except (KeyError, TypeError, ValueError):
+                break                     # a malformed record ends the usable journal
+            out.last_t, out.last_ping = t, ping
+            out.samples.extend(samples)
+            out.soundings += n
             out.records += 1
-            pos = good = end
-        if good < len(data):
-            out.truncated_bytes = len(data) - good
-            with open(self.path, "r+b") as f:
-                f.truncate(good)
-                f.flush()
-                os.fsync(f.fileno())
         return out
 
     def append(self, t: float, ping: int, samples: list[tuple[int, float, float, float, float]],
                n: int = 0) -> None:
         """One processed batch of `n` soundings and the samples it retained."""
-        body = msgpack.packb({"v": 1, "t": float(t), "ping": int(ping), "n": int(n),
-                              "samples": [list(s) for s in samples]}, use_bin_type=True)
-        self._f.write(_LEN.pack(len(body)) + body + _CRC.pack(zlib.crc32(body)))
+        self._file.append({"v": 1, "t": float(t), "ping": int(ping), "n": int(n),
+                           "samples": [list(x) for x in samples]}, sync=bool(samples))
         self.records += 1
         if samples:
-            self._f.flush()
-            os.fsync(self._f.fileno())
             self.fsyncs += 1
 
     def close(self) -> None:
-        try:
-            self._f.flush()
-            os.fsync(self._f.fileno())
-        finally:
-            self._f.close()
+        self._file.close()
 
     def __enter__(self) -> Journal:
         return self

@@ -31,10 +31,7 @@ from __future__ import annotations
 import logging
 import math
 import os
-import struct
 import time
-import zlib
-from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -43,6 +40,7 @@ import zenoh
 
 from common.bus import Runtime
 from common.gp import SampleSet
+from common.records import RecordFile
 from proto import keys
 from proto import messages as msg
 from services.logger.node import decode_reply, recent_key
@@ -86,64 +84,6 @@ def query_records(session: zenoh.Session, vehicle: str, timeout: float = 2.0
                 return {k: list(m.get(k, [])) for k in ("epochs", "bounds", "segments")}
     return None
 
-_LEN = struct.Struct(">I")
-_CRC = struct.Struct(">I")
-MAX_RECORD = 8 * 1024 * 1024
-
-
-class StateJournal:
-    """Append-only records (4-byte length + msgpack map + CRC32), torn tail cut on load."""
-
-    def __init__(self, path: str | os.PathLike[str]) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.records, self.truncated_bytes = self._load()
-        self._f = open(self.path, "ab")  # noqa: SIM115 - lives as long as the node
-
-    def _load(self) -> tuple[list[dict[str, Any]], int]:
-        if not self.path.exists():
-            return [], 0
-        data = self.path.read_bytes()
-        out: list[dict[str, Any]] = []
-        pos = good = 0
-        while pos + 4 <= len(data):
-            (n,) = _LEN.unpack_from(data, pos)
-            end = pos + 4 + n + 4
-            if n == 0 or n > MAX_RECORD or end > len(data):
-                break
-            body = data[pos + 4:pos + 4 + n]
-            if zlib.crc32(body) != _CRC.unpack_from(data, pos + 4 + n)[0]:
-                break
-            try:
-                rec = msgpack.unpackb(body, raw=False)
-            except Exception:
-                break
-            if not isinstance(rec, dict):
-                break
-            out.append(rec)
-            pos = good = end
-        if good < len(data):
-            with open(self.path, "r+b") as f:
-                f.truncate(good)
-                f.flush()
-                os.fsync(f.fileno())
-        return out, len(data) - good
-
-    def append(self, rec: dict[str, Any], sync: bool = False) -> None:
-        body = msgpack.packb(rec, use_bin_type=True)
-        self._f.write(_LEN.pack(len(body)) + body + _CRC.pack(zlib.crc32(body)))
-        self._f.flush()
-        if sync:
-            os.fsync(self._f.fileno())
-
-    def close(self) -> None:
-        try:
-            self._f.flush()
-            os.fsync(self._f.fileno())
-        finally:
-            self._f.close()
-
-
 class PlannerNode:
     def __init__(self, cfg: dict[str, Any], planner_kind: str | None = None,
                  state: str | None = None) -> None:
@@ -177,10 +117,10 @@ class PlannerNode:
         self._reconcile_asked: float | None = None
         self.vehicle_time: float | None = None
         self.counters: dict[str, int] = {}
-        self.journal: StateJournal | None = None
+        self.journal: RecordFile | None = None
         path = state if state is not None else os.environ.get(STATE_ENV, "")
         if path:
-            self.journal = StateJournal(path)
+            self.journal = RecordFile(path)
             self._restore(self.journal.records)
             if not self.journal.records:
                 self.journal.append(self._header(), sync=True)
