@@ -12,63 +12,27 @@ import numpy as np
 
 from common import config as mcfg
 from isobath.summary import build_summary, write_outputs
-from proto import keys
+from isobath.view import MissionView
 from proto import messages as msg
 from services.logger.core.recorder import read_log
 
 
-class LogFollower:
+class LogFollower(MissionView):
     """The same view of a mission as `isobath.mission.Follower`, read from a log."""
 
     def __init__(self, log: Path, vehicle: str) -> None:
-        self.epochs: dict[int, msg.Epoch] = {}
-        self.bounds: dict[int, msg.Bound] = {}
-        self.events: list[msg.VehicleEvent] = []
-        self.track: list[tuple[float, float, float]] = []
-        self.soundings_published = 0
-        self.watermark: msg.Watermark | None = None
-        self.segments: list[msg.Segment] = []
-        samples: dict[int, msg.Sample] = {}
-        self.rejected = 0
-        seen_pings: set[int] = set()
-        k = {name: getattr(keys, name)(vehicle) for name in (
-            "plan_epoch", "plan_bound", "vehicle_event", "nav", "soundings", "map_watermark",
-            "plan_segment", "map_samples")}
+        super().__init__(vehicle)
         for key, payload, _, _ in read_log(log):
             try:
-                if key == k["plan_epoch"]:
-                    e = msg.Epoch.decode(payload)
-                    self.epochs[e.step] = e
-                elif key == k["plan_bound"]:
-                    b = msg.Bound.decode(payload)
-                    self.bounds[b.step] = b
-                elif key == k["vehicle_event"]:
-                    self.events.append(msg.VehicleEvent.decode(payload))
-                elif key == k["nav"]:
-                    n = msg.Nav.decode(payload)
-                    self.track.append((n.t, n.north, n.east))
-                elif key == k["soundings"]:
-                    s = msg.Soundings.decode(payload)
-                    if s.ping not in seen_pings:   # a batch counts once
-                        seen_pings.add(s.ping)
-                        self.soundings_published += len(s.depths)
-                elif key == k["map_watermark"]:
-                    w = msg.Watermark.decode(payload)
-                    if self.watermark is None or (w.t, w.seq) >= (self.watermark.t,
-                                                                self.watermark.seq):
-                        self.watermark = w
-                elif key == k["plan_segment"]:
-                    self.segments.append(msg.Segment.decode(payload))
-                elif key == k["map_samples"]:
-                    smp = msg.Sample.decode(payload)
-                    samples.setdefault(smp.seq, smp)
+                self.handle(key, payload)
             except Exception:
                 self.rejected += 1
-        order = sorted(samples)
+        order = sorted(self.samples)
+        smp = self.samples
         self.snapshot = msg.Snapshot(
-            points=np.array([[samples[q].north, samples[q].east] for q in order]).reshape(-1, 2),
-            depths=np.array([samples[q].depth for q in order]), seq=order[-1] if order else 0,
-            times=np.array([samples[q].t for q in order]),
+            points=np.array([[smp[q].north, smp[q].east] for q in order]).reshape(-1, 2),
+            depths=np.array([smp[q].depth for q in order]), seq=order[-1] if order else 0,
+            times=np.array([smp[q].t for q in order]),
             seqs=np.array(order, np.int64))
 
 

@@ -21,6 +21,7 @@ import zenoh
 from common import config as mcfg
 from isobath import procs
 from isobath.summary import build_summary, write_outputs
+from isobath.view import MissionView
 from proto import keys
 from proto import messages as msg
 from services.planner.node import query_records
@@ -63,54 +64,26 @@ def ensure_terrain(cfg: dict[str, Any]) -> Path:
     return path
 
 
-class Follower:
+class Follower(MissionView):
     """Collects what the summary needs from the bus."""
 
     def __init__(self, session: zenoh.Session, vehicle: str) -> None:
+        super().__init__(vehicle)
         self.q: queue.Queue[tuple[str, bytes]] = queue.Queue()
-        self.epochs: dict[int, msg.Epoch] = {}
-        self.bounds: dict[int, msg.Bound] = {}
-        self.events: list[msg.VehicleEvent] = []
-        self.track: list[tuple[float, float, float]] = []
-        self.soundings_published = 0
-        self.watermark: msg.Watermark | None = None
-        self.segments: list[msg.Segment] = []
-        self.rejected = 0
         self.recovered = 0
-        self.subs = [session.declare_subscriber(k, self._cb) for k in (
-            keys.plan_epoch(vehicle), keys.plan_bound(vehicle), keys.vehicle_event(vehicle),
-            keys.nav(vehicle), keys.soundings(vehicle), keys.map_watermark(vehicle),
-            keys.plan_segment(vehicle))]
-        self.vehicle = vehicle
+        self.subs = [session.declare_subscriber(k, self._cb) for k in self.keys()]
 
     def _cb(self, s: zenoh.Sample) -> None:
         self.q.put((str(s.key_expr), s.payload.to_bytes()))
 
     def drain(self, timeout: float) -> None:
-        v = self.vehicle
         try:
             key, payload = self.q.get(timeout=timeout)
         except queue.Empty:
             return
         while True:
             try:
-                if key == keys.plan_epoch(v):
-                    e = msg.Epoch.decode(payload)
-                    self.epochs[e.step] = e
-                elif key == keys.plan_bound(v):
-                    b = msg.Bound.decode(payload)
-                    self.bounds[b.step] = b
-                elif key == keys.vehicle_event(v):
-                    self.events.append(msg.VehicleEvent.decode(payload))
-                elif key == keys.nav(v):
-                    n = msg.Nav.decode(payload)
-                    self.track.append((n.t, n.north, n.east))
-                elif key == keys.soundings(v):
-                    self.soundings_published += len(msg.Soundings.decode(payload).depths)
-                elif key == keys.map_watermark(v):
-                    self.watermark = msg.Watermark.decode(payload)
-                elif key == keys.plan_segment(v):
-                    self.segments.append(msg.Segment.decode(payload))
+                self.handle(key, payload)
             except Exception as ex:  # a bad message must not stop the mission's bookkeeping
                 self.rejected += 1
                 print(f"\nwarning: undecodable message on {key}: {ex}", file=sys.stderr)
