@@ -9,13 +9,16 @@ SEED    ?= 0
 CLOCK   ?= lockstep
 OUT     ?=
 
-.PHONY: setup mission test unit contract integration bench lint terrain clean help
+.PHONY: setup mission test unit contract integration bench lint terrain clean help \
+	docker-setup base-image image compose-test
 
 help:
 	@echo "make mission   set up and run a simulated mission (PLANNER=$(PLANNER) STEPS=$(STEPS) SEED=$(SEED) CLOCK=$(CLOCK))"
 	@echo "make test      set up and run every test (unit, contract, integration)"
 	@echo "make bench     run the benchmarks and print their figures"
 	@echo "make lint      ruff"
+	@echo "make compose-test  build the image and run a mission (and a fault) under docker compose"
+	@echo "make image     build the docker image (BASE_IMAGE=... or built from Debian's packages)"
 
 $(STAMP): pyproject.toml
 	test -x $(VPY) || $(PY) -m venv $(VENV)
@@ -46,6 +49,22 @@ bench: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check proto common services sim isobath tests bench
+
+# --- docker (DESIGN §5): the base image is built from Debian's packages when no registry is
+# reachable; pass BASE_IMAGE=python:3.11-slim-bookworm where one is
+BASE_IMAGE ?= isobath-base:bookworm
+
+docker-setup:
+	sh tests/compose/setup_docker.sh
+
+base-image: docker-setup
+	@if [ "$(BASE_IMAGE)" = "isobath-base:bookworm" ]; then sh tests/compose/base_image.sh; fi
+
+image: base-image
+	docker build --network host --build-arg BASE_IMAGE=$(BASE_IMAGE) -t isobath:latest .
+
+compose-test: $(STAMP) docker-setup
+	BASE_IMAGE=$(BASE_IMAGE) $(VPY) tests/compose/run.py
 
 terrain: $(STAMP)
 	$(VPY) -m sim.claytor --out configs/claytor_terrain.npz

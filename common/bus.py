@@ -36,6 +36,15 @@ M = TypeVar("M", bound=Message)
 HEARTBEAT_PERIOD_S = 0.5
 MAX_CALLBACK_ERRORS = 100
 INBOX_SIZE = 200_000
+#: the work loop touches this file with each heartbeat (a container healthcheck reads its
+#: age: `python -m common.health`); unset = no file
+HEALTH_FILE_ENV = "ISOBATH_HEALTH_FILE"
+#: a work loop that has not come round for this many seconds is hung: the service exits
+#: (EXIT_HUNG) so its supervisor (docker's restart policy, `isobath mission`) restarts it;
+#: 0 turns the watchdog off
+WATCHDOG_ENV = "ISOBATH_WATCHDOG_S"
+WATCHDOG_DEFAULT_S = 60.0
+EXIT_HUNG = 70
 
 
 def add_common_args(p: argparse.ArgumentParser, *, config_required: bool = True) -> None:
@@ -88,6 +97,8 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
         conf.insert_json5("scouting/gossip/autoconnect", '{"router": [], "peer": ["router"]}')
     # a hung process loses its liveliness token in ~2 s instead of 10 s
     conf.insert_json5("transport/link/tx/lease", "2000")
+    from common import security  # ISOBATH_ZENOH_IDENTITY: mTLS + ACL (docs/security.md)
+    security.apply(conf)
     return conf
 
 
@@ -124,6 +135,12 @@ class Runtime:
         self.exit_code = 0
         self._hb_pub: Any = None
         self._hb_last = 0.0
+        self._loop_wall = time.monotonic()      # the loop's last turn (the watchdog reads it)
+        self.health_file = os.environ.get(HEALTH_FILE_ENV) or None
+        try:
+            self.watchdog_s = float(os.environ.get(WATCHDOG_ENV, WATCHDOG_DEFAULT_S))
+        except ValueError:
+            self.watchdog_s = WATCHDOG_DEFAULT_S
 
     # -- declarations -------------------------------------------------------------------
     def publisher(self, key: str, *, reliable: bool = True) -> zenoh.Publisher:
@@ -219,8 +236,13 @@ class Runtime:
         self._hb_pub = self.publisher(keys.heartbeat(self.name, self.vehicle), reliable=False)
         node.start(self)
         next_tick = time.monotonic()
+        self._loop_wall = next_tick
+        if self.watchdog_s > 0:
+            threading.Thread(target=self._watchdog, name=f"{self.name}-watchdog",
+                             daemon=True).start()
         try:
             while not self._stop.is_set():
+                self._loop_wall = time.monotonic()
                 timeout = max(0.0, next_tick - time.monotonic())
                 try:
                     fn, args = self._inbox.get(timeout=timeout)
@@ -257,6 +279,19 @@ class Runtime:
                 token.undeclare()
         return self.exit_code
 
+    def _watchdog(self) -> None:
+        """Exit the process when the work loop is stuck (a handler that never returns, a
+        deadlock): a hung service keeps its zenoh liveliness but does no work. A SIGSTOP
+        freezes this thread too; after SIGCONT the loop comes round at once."""
+        period = min(1.0, self.watchdog_s / 4)
+        while not self._stop.wait(period):
+            stuck = time.monotonic() - self._loop_wall
+            if stuck > self.watchdog_s:
+                log.error("work loop stuck for %.1f s (> %s=%.0f): exiting %d for a restart",
+                          stuck, WATCHDOG_ENV, self.watchdog_s, EXIT_HUNG)
+                logging.shutdown()
+                os._exit(EXIT_HUNG)
+
     def _dispatch(self, fn: Callable[..., None], args: tuple[Any, ...]) -> None:
         try:
             fn(*args)
@@ -289,6 +324,19 @@ class Runtime:
                        counters={k: int(v) for k, v in counters.items()},
                        t=getattr(node, "vehicle_time", None))
         self._hb_pub.put(hb.encode())
+        if self.health_file:
+            self._touch_health(wall)
+
+    def _touch_health(self, wall: float) -> None:
+        try:
+            tmp = f"{self.health_file}.tmp"
+            with open(tmp, "w") as f:
+                f.write(f"{self.name} {os.getpid()} {wall:.3f} {self.loops}\n")
+            os.replace(tmp, self.health_file)
+        except OSError as e:
+            self.counters["health_file_errors"] += 1
+            if self.counters["health_file_errors"] == 1:
+                log.warning("cannot write health file %s: %s", self.health_file, e)
 
 
 def install_signal_handlers(rt_holder: list[Runtime]) -> None:

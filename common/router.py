@@ -3,6 +3,12 @@
 It gives discovery (gossip) and the shore link; services talk peer to peer, so losing the
 router does not lose data between services already linked. Run:
 `python -m common.router --listen tcp/127.0.0.1:7447 [--config mission.toml]`.
+
+In the field the router is the one endpoint reachable from outside the board: run it with
+ISOBATH_ZENOH_CONFIG=configs/zenoh/field.json5, ISOBATH_ZENOH_IDENTITY=router and
+ISOBATH_ZENOH_PKI=DIR, and `--listen tls/0.0.0.0:7447` (or the shore-side address); it then
+accepts only TLS sessions with a certificate of the mission's CA and forwards only what the
+sender's role may publish (docs/security.md).
 """
 
 from __future__ import annotations
@@ -29,7 +35,9 @@ class RouterNode:
 def main(argv: list[str] | None = None) -> int:
     p = bus.parser("python -m common.router", __doc__.splitlines()[0], bus.help_epilog(
         [], ["auv/V/health/router (liveliness), auv/V/health/router/heartbeat"], [
-            "routing and liveliness for every peer and client that connects"], []))
+            "routing and liveliness for every peer and client that connects",
+            "secured (ISOBATH_ZENOH_IDENTITY=router, field.json5): mTLS + ACL, "
+            "docs/security.md"], []))
     bus.add_common_args(p, config_required=False)
     args = p.parse_args(argv)
     args.mode = "router"

@@ -24,6 +24,17 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--clock", help="lockstep (default), realtime or xFACTOR, e.g. x10")
     m.add_argument("--out", help="mission folder (default runs/<time>-<planner>)")
     m.add_argument("--timeout", type=float, help="give up after this many wall seconds")
+    m.add_argument("--sim-port", type=int, metavar="PORT",
+                   help="TCP port (on 127.0.0.1) the simulated vehicle listens on "
+                        "(default: a free port)")
+    m.add_argument("--vehicle-link", metavar="HOST:PORT",
+                   help="where the gateway connects for the vehicle link (default: the "
+                        "simulated vehicle, 127.0.0.1:SIM_PORT); e.g. a TCP proxy in front "
+                        "of --sim-port, to put link faults in the path")
+    m.add_argument("--sim-arg", action="append", default=[], metavar="ARG",
+                   help="one more argument for the simulated vehicle (python -m sim), e.g. "
+                        "--sim-arg=--link-drop=60:5 or --sim-arg=--dvl-fault=stuck (write "
+                        "it with '=' when it starts with '-'; repeatable)")
     r = sub.add_parser("report", help="rebuild summary.json, report.md and figures from a "
                        "mission folder's log alone")
     r.add_argument("mission", help="mission folder (holds log.mcap and mission.toml)")
@@ -55,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     ex.add_argument("--distributed", action="store_true",
                     help="run full distributed missions instead of the in-process cores")
     ex.add_argument("--out", default="runs/experiment")
+    from isobath.follow import add_parser as add_follow
+    add_follow(sub)
     t = sub.add_parser("terrain", help="write the default lake terrain (.npz) from a seed")
     t.add_argument("--out", default="configs/claytor_terrain.npz")
     t.add_argument("--seed", type=int, default=None)
@@ -71,6 +84,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "experiment":
         from isobath.experiment import run as experiment
         return experiment(args)
+    if args.cmd == "follow":
+        from isobath.follow import run as follow
+        return follow(args)
     if args.cmd == "terrain":
         from sim import claytor
         return claytor.main(["--out", args.out] + ([] if args.seed is None

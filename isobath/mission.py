@@ -177,12 +177,19 @@ def run(args: Any) -> int:
             stale.unlink()
     cfg_path = out / "mission.toml"
     cfg_path.write_text(mcfg.dumps(cfg))
-    router_port, sim_port = procs.free_port(), procs.free_port()
+    router_port = procs.free_port()
+    sim_port = getattr(args, "sim_port", None) or procs.free_port()
+    vehicle_link = getattr(args, "vehicle_link", None)
+    sim_args = list(getattr(args, "sim_arg", None) or [])
     router = f"tcp/127.0.0.1:{router_port}"
     ps = procs.ProcessSet(out / "logs")
     wall0 = time.monotonic()
     print(f"isobath mission: {steps} steps, planner {cfg['planner']['kind']}, clock "
           f"{cfg['sim']['clock']}, seed {cfg['planner']['seed']} → {out}", file=sys.stderr)
+    if vehicle_link or sim_args:
+        print(f"vehicle link: sim listens on 127.0.0.1:{sim_port} (sim args: "
+              f"{' '.join(sim_args) or 'none'}), gateway connects to "
+              f"{vehicle_link or f'127.0.0.1:{sim_port}'}", file=sys.stderr)
     ok = False
     exit_codes: dict[str, Any] = {}
     timeout = float(args.timeout) if args.timeout else max(600.0, 20.0 * steps)
@@ -191,7 +198,8 @@ def run(args: Any) -> int:
         follower = Follower(session, vehicle)
         try:
             procs.start_stack(ps, cfg_path, router_port=router_port, sim_port=sim_port,
-                              out_dir=out, live=live)
+                              out_dir=out, live=live, sim_args=sim_args,
+                              vehicle_link=vehicle_link)
             print(f"all services up in {time.monotonic() - wall0:.1f} s", file=sys.stderr)
             (out / "pids.json").write_text(json.dumps(ps.pids()))
             last_line = 0.0

@@ -195,8 +195,11 @@ def start_stack(ps: ProcessSet, config: Path, *, router_port: int, sim_port: int
                 out_dir: Path, live: Liveliness, planner: str | None = None,
                 with_sim: bool = True, with_logger: bool = True,
                 services: tuple[str, ...] = ("mapping", "navigation", "gateway", "planner"),
-                timeout: float = 60.0) -> None:
-    """Start router, logger, sim and the services in dependency order, each waited for."""
+                timeout: float = 60.0, sim_args: list[str] | None = None,
+                vehicle_link: str | None = None) -> None:
+    """Start router, logger, sim and the services in dependency order, each waited for.
+    The sim listens on 127.0.0.1:`sim_port` (with `sim_args` added to its command line);
+    the gateway connects to `vehicle_link` (HOST:PORT), by default the sim."""
     router = f"tcp/127.0.0.1:{router_port}"
     ps.start("router", "common.router", ["--config", str(config), "--listen", router])
     live.wait("router", timeout, ps)
@@ -208,9 +211,10 @@ def start_stack(ps: ProcessSet, config: Path, *, router_port: int, sim_port: int
     for s in services:
         if s == "gateway":
             if with_sim:
-                order.append(("sim", "sim", ["--listen-tcp", f"127.0.0.1:{sim_port}"], {}))
-            order.append(("gateway", "services.gateway", ["--vehicle",
-                                                           f"127.0.0.1:{sim_port}"], {}))
+                order.append(("sim", "sim", ["--listen-tcp", f"127.0.0.1:{sim_port}",
+                                             *(sim_args or [])], {}))
+            order.append(("gateway", "services.gateway",
+                          ["--vehicle", vehicle_link or f"127.0.0.1:{sim_port}"], {}))
         elif s == "planner":
             # the planner's state journal lives in the mission folder (a restart resumes)
             order.append(("planner", "services.planner",

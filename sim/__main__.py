@@ -28,7 +28,10 @@ EPILOG = bus.help_epilog(
                  "range_noise, nav_drift, heading_noise_deg, attitude_deg, dropout_prob",
                  "[vehicle] start, speed, depth", "[area] polygon (the vehicle's geofence)",
                  "heartbeat counters: pings (DVL pings produced), lseq, lseq_acked, retained, "
-                 "retained_dropped, frames_resent, connects, holds, link_drops"],
+                 "retained_dropped, frames_resent, connects, holds, loiters, link_drops; "
+                 "measured from the first segment to the final one (longest, ms): "
+                 "idle_max_wall_ms, idle_max_vehicle_ms (no segment to drive), "
+                 "clock_stop_max_ms (lockstep clock standing still), gateway_silent_max_ms"],
 )
 
 

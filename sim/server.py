@@ -19,6 +19,14 @@ bounded by RETAIN_MAX (the oldest is dropped and counted in `retained_dropped`).
 Fault switches for tests: `link_drops` [(vehicle time, seconds)]: at that vehicle time the
 connection is reset (what the socket held is lost) and new connections are refused for that
 many wall seconds; the DVL fault and the nav jump live in the model.
+
+Measurements (gauges in the heartbeat, no effect on behaviour), each the longest interval
+between the start of the first segment and the arrival at the `final` one, in ms:
+`idle_max_wall_ms` / `idle_max_vehicle_ms` — the vehicle had no segment to drive (from the
+end of one to the start of the next: a hold, or in lockstep a stopped clock at a waypoint),
+in wall and in vehicle time (lockstep: ~0, its clock stops instead); `clock_stop_max_ms` —
+lockstep: the clock stood still, for any reason (no segment, silent gateway, undrained link);
+`gateway_silent_max_ms` — nothing was heard from the gateway. `loiters` counts hold → loiter.
 """
 
 from __future__ import annotations
@@ -83,6 +91,13 @@ class SimVehicleServer:
         self._link_drops = sorted(link_drops or [])
         self._refuse_until = 0.0
         self.listen_sock: socket.socket | None = None
+        # measurements only (see the module docstring): None until the mission begins
+        self._in_mission: bool | None = None     # True from the first segment to the final
+        self._idle_since: tuple[float, float] | None = None      # (wall, vehicle time)
+        self._stopped_since: float | None = None                 # lockstep clock, wall
+        self._last_heard: float | None = None                    # wall
+        self._max = {"idle_max_wall_ms": 0.0, "idle_max_vehicle_ms": 0.0,
+                     "clock_stop_max_ms": 0.0, "gateway_silent_max_ms": 0.0}
 
     @property
     def vehicle_time(self) -> float:
@@ -95,8 +110,62 @@ class SimVehicleServer:
 
     def gauges(self) -> dict[str, int]:
         with self._lock:
-            return {"lseq": self._next_lseq - 1, "lseq_acked": self._acked,
-                    "retained": self.retained, "pings": int(getattr(self.model, "pings", 0))}
+            g = {"lseq": self._next_lseq - 1, "lseq_acked": self._acked,
+                 "retained": self.retained, "pings": int(getattr(self.model, "pings", 0))}
+            g.update({k: int(round(v)) for k, v in self._maxima().items()})
+            return g
+
+    # -- measurements (no effect on behaviour; caller holds the lock) -----------------------
+    def _note_max(self, name: str, seconds: float) -> None:
+        self._max[name] = max(self._max[name], 1000.0 * seconds)
+
+    def _maxima(self) -> dict[str, float]:
+        """The longest intervals so far, the ones still running included."""
+        m = dict(self._max)
+        if self._in_mission:
+            now = time.monotonic()
+            if self._idle_since is not None:
+                m["idle_max_wall_ms"] = max(m["idle_max_wall_ms"],
+                                            1000.0 * (now - self._idle_since[0]))
+                m["idle_max_vehicle_ms"] = max(m["idle_max_vehicle_ms"], 1000.0 * (
+                    self.model.t - self._idle_since[1]))
+            if self._stopped_since is not None:
+                m["clock_stop_max_ms"] = max(m["clock_stop_max_ms"],
+                                             1000.0 * (now - self._stopped_since))
+            if self._last_heard is not None:
+                m["gateway_silent_max_ms"] = max(m["gateway_silent_max_ms"],
+                                                 1000.0 * (now - self._last_heard))
+        return m
+
+    def _measure_heard(self) -> None:
+        now = time.monotonic()
+        if self._in_mission and self._last_heard is not None:
+            self._note_max("gateway_silent_max_ms", now - self._last_heard)
+        self._last_heard = now
+
+    def _measure_clock(self, running: bool) -> None:
+        """Lockstep: the clock advances (running) or stands still this loop."""
+        if running:
+            if self._stopped_since is not None and self._in_mission:
+                self._note_max("clock_stop_max_ms", time.monotonic() - self._stopped_since)
+            self._stopped_since = None
+        elif self._stopped_since is None:
+            self._stopped_since = time.monotonic()
+
+    def _measure_segment_start(self) -> None:
+        if self._idle_since is not None and self._in_mission:
+            w, t = self._idle_since
+            self._note_max("idle_max_wall_ms", time.monotonic() - w)
+            self._note_max("idle_max_vehicle_ms", self.model.t - t)
+        self._idle_since = None
+        if self._in_mission is None:     # the first segment: the mission begins
+            self._in_mission = True
+            self._stopped_since = None   # waiting at the start is not a stop
+
+    def _measure_segment_end(self, final: bool) -> None:
+        if final and self._in_mission:
+            self._in_mission = False     # the mission is over: nothing more is measured
+        self._idle_since = (time.monotonic(), float(self.model.t))
 
     # -- lifecycle ----------------------------------------------------------------------
     def start(self) -> None:
@@ -211,6 +280,7 @@ class SimVehicleServer:
             with self._lock:
                 if self._conn is not conn:
                     break
+                self._measure_heard()
                 self._last_rx = time.monotonic()
                 self._silence_reported = False
                 for item in items:
@@ -332,7 +402,9 @@ class SimVehicleServer:
         while not self._closing.is_set():
             with self._lock:
                 if self.factor is None:
-                    if not self._lockstep_ready():
+                    ready = self._lockstep_ready()
+                    self._measure_clock(ready)
+                    if not ready:
                         self._report_silence()
                         self._lock.wait(0.05)
                         continue
@@ -385,6 +457,7 @@ class SimVehicleServer:
         seg = self._queue.popleft()
         self._active = seg
         self.model.set_segment(np.asarray(seg.start), np.asarray(seg.end), seg.speed, seg.depth)
+        self._measure_segment_start()
         if self._hold_phase is not None:
             self._hold_phase = None
 
@@ -405,6 +478,7 @@ class SimVehicleServer:
             elif (self._hold_phase == "hold"
                   and self.model.t - self._hold_started_t > fr.HOLD_TIME_S):
                 self._hold_phase = "loiter"
+                self.counters["loiters"] += 1
                 self.model.loiter(fr.LOITER_RADIUS_M)
                 self._push(fr.Hold(t=self.model.t, phase="loiter", reason="hold time over"))
 
@@ -421,6 +495,7 @@ class SimVehicleServer:
         if "reached" in events and self._active is not None:
             seg = self._active
             self._active = None
+            self._measure_segment_end(bool(seg.final))
             self._push(fr.SegmentReached(seq=seg.seq, t=self.model.t, north=nav["north"],
                                          east=nav["east"]))
             if self.factor is not None and self._queue:

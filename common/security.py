@@ -1,0 +1,360 @@
+"""Deployment security for the bus: mutual TLS identities and the access-control table.
+
+Every process on a secured bus has one identity, its role (`gateway`, `planner`, ...,
+`shore`), carried as the common name of its X.509 certificate, signed by the mission's own
+CA. Every zenoh node — the router and every peer — listens and connects over TLS only,
+demands a certificate signed by that CA from whoever connects (mTLS), and applies the same
+access-control list on what it receives (ingress), keyed by the neighbour's certificate
+name. With TLS both ends of a link learn the other's name; with user/password only the
+accepting end does, which cannot key an ACL in a gossiped peer mesh (docs/security.md).
+
+A service opts in with three environment variables (read by `apply`, called at the end of
+`common.bus.zenoh_config`):
+
+- ISOBATH_ZENOH_CONFIG=configs/zenoh/field.json5   the ACL and TLS-only transport
+- ISOBATH_ZENOH_IDENTITY=planner                   its role: the files <role>.pem/.key
+- ISOBATH_ZENOH_PKI=/etc/isobath/pki               ca.pem and the role's cert and key
+
+`ROLES` is the one statement of who may publish and serve what, built from `proto.keys`;
+`configs/zenoh/field.json5` is generated from it (`python -m common.security config`).
+`python -m common.security pki DIR` makes a CA and a certificate for every role (openssl).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import stat
+import subprocess
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from proto import keys
+
+log = logging.getLogger("isobath")
+
+ENV_IDENTITY = "ISOBATH_ZENOH_IDENTITY"
+ENV_PKI = "ISOBATH_ZENOH_PKI"
+DEFAULT_PKI = "/etc/isobath/pki"
+CA_NAME = "ca"   # ca.pem (public, on every node); ca.key stays off the board
+
+_V = "VEHICLE"   # placeholder vehicle id, replaced by the `*` chunk in ACL key expressions
+
+
+def _any_vehicle(key_fn: Callable[..., str], *args: str) -> str:
+    """A `proto.keys` key with the vehicle chunk as `*` (the ACL holds for every vehicle)."""
+    key = key_fn(*args, _V) if args else key_fn(_V)
+    prefix = f"auv/{_V}/"
+    assert key.startswith(prefix), key
+    return "auv/*/" + key[len(prefix):]
+
+
+@dataclass(frozen=True)
+class Role:
+    """What one identity may put on the bus and which queryables it may serve. Every bus
+    service also puts its heartbeat and holds its liveliness token (`bus.Runtime.run`)."""
+
+    publishes: tuple[Callable[..., str], ...] = ()
+    serves: tuple[Callable[..., str], ...] = ()
+    bus_service: bool = True
+
+
+# Derived from services/*/node.py (rt.publisher / rt.queryable) and common/bus.py (Runtime).
+ROLES: dict[str, Role] = {
+    "router": Role(),                        # plus forwarding: see `acl()`
+    "gateway": Role(publishes=(keys.nav, keys.dvl, keys.vehicle_event)),
+    "navigation": Role(publishes=(keys.soundings,), serves=(keys.soundings_history,)),
+    "mapping": Role(publishes=(keys.map_samples, keys.map_watermark, keys.map_grid,
+                               keys.map_isobath),
+                    serves=(keys.map_predict, keys.map_snapshot)),
+    "planner": Role(publishes=(keys.plan_segment, keys.plan_epoch, keys.plan_bound),
+                    serves=(keys.plan_records,)),
+    "logger": Role(serves=(keys.log_recent,)),
+    "sim": Role(),                           # simulation only: heartbeat and token
+    "shore": Role(bus_service=False),        # read-only: subscribe, query, liveliness
+}
+
+READ = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
+WRITE = ["put", "declare_queryable", "reply", "liveliness_token"]
+ALL = ["put", "delete", *READ, "declare_queryable", "reply", "liveliness_token"]
+
+
+class SecurityError(Exception):
+    """A secured configuration that cannot work; the message says what to set."""
+
+
+def acl(roles: dict[str, Role] | None = None) -> dict[str, Any]:
+    """The zenoh `access_control` section: default deny; everything may leave (egress is
+    not where a rogue is stopped); on ingress every identity may read `auv/**`, each role
+    may put, serve and hold a token only on its own keys, and the router may forward
+    anything under `auv/**` (it applied these rules when the message entered it)."""
+    roles = ROLES if roles is None else roles
+    rules: list[dict[str, Any]] = [
+        {"id": "egress", "permission": "allow", "flows": ["egress"], "messages": ALL,
+         "key_exprs": ["**"]},
+        {"id": "read", "permission": "allow", "flows": ["ingress"], "messages": READ,
+         "key_exprs": [keys.all_keys()]},
+        {"id": "router-forward", "permission": "allow", "flows": ["ingress"],
+         "messages": WRITE, "key_exprs": [keys.all_keys()]},
+    ]
+    subjects: list[dict[str, Any]] = [{"id": "everyone"}]
+    policies: list[dict[str, Any]] = [
+        {"id": "egress", "rules": ["egress"], "subjects": ["everyone"]},
+        {"id": "read", "rules": ["read"], "subjects": list(roles)},
+        {"id": "router-forward", "rules": ["router-forward"], "subjects": ["router"]},
+    ]
+    for name, role in roles.items():
+        subjects.append({"id": name, "cert_common_names": [name]})
+        own: list[str] = []
+        puts = [_any_vehicle(k) for k in role.publishes]
+        if role.bus_service:
+            puts.append(_any_vehicle(keys.heartbeat, name))
+        if puts:
+            rules.append({"id": f"{name}-publish", "permission": "allow",
+                          "flows": ["ingress"], "messages": ["put"], "key_exprs": puts})
+            own.append(f"{name}-publish")
+        if role.serves:
+            rules.append({"id": f"{name}-serve", "permission": "allow", "flows": ["ingress"],
+                          "messages": ["declare_queryable", "reply"],
+                          "key_exprs": [_any_vehicle(k) for k in role.serves]})
+            own.append(f"{name}-serve")
+        if role.bus_service:
+            rules.append({"id": f"{name}-alive", "permission": "allow", "flows": ["ingress"],
+                          "messages": ["liveliness_token"],
+                          "key_exprs": [_any_vehicle(keys.health, name)]})
+            own.append(f"{name}-alive")
+        if own:
+            policies.append({"id": name, "rules": own, "subjects": [name]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def field_config() -> dict[str, Any]:
+    """The deployment zenoh config (`configs/zenoh/field.json5`): TLS only, no multicast,
+    the ACL. Identity (certificate paths) comes from the environment, see `apply`."""
+    return {
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"protocols": ["tls"]}},
+        "access_control": acl(),
+    }
+
+
+def render_field_config() -> str:
+    """`configs/zenoh/field.json5`, exactly as committed (JSON is valid JSON5)."""
+    head = ("// isobath deployment zenoh config: TLS only, access control by certificate "
+            "name.\n// GENERATED by `python -m common.security config` from ROLES in "
+            "common/security.py:\n// edit ROLES and regenerate, do not edit by hand. "
+            "See docs/security.md.\n")
+    return head + _render(field_config()) + "\n"
+
+
+def _render(obj: Any, pad: str = "") -> str:
+    """JSON, one field per line, lists of strings on one line (readable, diffable)."""
+    inner = pad + "  "
+    if isinstance(obj, dict):
+        items = [f"{inner}{json.dumps(k)}: {_render(v, inner)}" for k, v in obj.items()]
+        return "{\n" + ",\n".join(items) + f"\n{pad}}}" if items else "{}"
+    if isinstance(obj, list) and any(isinstance(v, (dict, list)) for v in obj):
+        return "[\n" + ",\n".join(inner + _render(v, inner) for v in obj) + f"\n{pad}]"
+    return json.dumps(obj)
+
+
+# -- a process's identity ---------------------------------------------------------------
+def identity_files(pki: str | Path, identity: str) -> dict[str, Path]:
+    d = Path(pki)
+    return {"ca": d / f"{CA_NAME}.pem", "cert": d / f"{identity}.pem",
+            "key": d / f"{identity}.key"}
+
+
+def _upgrade_endpoints(conf: zenoh.Config, path: str) -> None:
+    """tcp/ endpoints become tls/ at the same address (the shared flags and the peer's
+    default `tcp/127.0.0.1:0` keep working); other protocols are left to be refused."""
+    raw = json.loads(conf.get_json(path))
+
+    def up(eps: list[str]) -> list[str]:
+        return ["tls/" + e[4:] if e.startswith("tcp/") else e for e in eps]
+    new = {m: up(v) for m, v in raw.items()} if isinstance(raw, dict) else up(raw or [])
+    if new != raw:
+        conf.insert_json5(path, json.dumps(new))
+
+
+def secure(conf: zenoh.Config, identity: str, pki: str | Path) -> zenoh.Config:
+    """Make `conf` a TLS-only session presenting `identity`'s certificate (mTLS) and
+    trusting only the CA in `pki`. Returns `conf`."""
+    if identity not in ROLES:
+        log.warning("identity %r is not a role of the ACL (%s): it may only read",
+                    identity, ", ".join(ROLES))
+    files = identity_files(pki, identity)
+    missing = [str(p) for p in files.values() if not p.is_file()]
+    if missing:
+        raise SecurityError(f"{ENV_IDENTITY}={identity}: missing {', '.join(missing)} "
+                            f"(make them with `python -m common.security pki DIR`)")
+    mode = files["key"].stat().st_mode
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        log.warning("%s is readable by others (mode %o): chmod 600 it", files["key"],
+                    mode & 0o777)
+    tls = {"root_ca_certificate": files["ca"], "listen_certificate": files["cert"],
+           "listen_private_key": files["key"], "connect_certificate": files["cert"],
+           "connect_private_key": files["key"]}
+    for k, p in tls.items():
+        conf.insert_json5(f"transport/link/tls/{k}", json.dumps(str(p.resolve())))
+    # both ends must enable mTLS; a connector without it silently presents no certificate
+    conf.insert_json5("transport/link/tls/enable_mtls", "true")
+    conf.insert_json5("transport/link/protocols", '["tls"]')
+    for path in ("connect/endpoints", "listen/endpoints"):
+        _upgrade_endpoints(conf, path)
+    return conf
+
+
+def apply(conf: zenoh.Config) -> None:
+    """The hook in `common.bus.zenoh_config`: with ISOBATH_ZENOH_IDENTITY set, secure the
+    session (`secure`) and insist on an ACL; without it, insist that the config has none
+    (an ACL without an identity only makes a service that cannot talk)."""
+    identity = os.environ.get(ENV_IDENTITY, "").strip()
+    acl_on = json.loads(conf.get_json("access_control/enabled") or "false") is True
+    if not identity:
+        if acl_on:
+            raise SecurityError(f"the zenoh config enables access control: set "
+                                f"{ENV_IDENTITY} (this service's role) and {ENV_PKI}")
+        return
+    if not acl_on:
+        raise SecurityError(f"{ENV_IDENTITY} is set but the zenoh config has no access "
+                            f"control: set ISOBATH_ZENOH_CONFIG=configs/zenoh/field.json5")
+    secure(conf, identity, os.environ.get(ENV_PKI) or DEFAULT_PKI)
+    log.info("zenoh: TLS only, identity %s, ACL on", identity)
+
+
+def client_config(connect: list[str], identity: str, pki: str | Path, *,
+                  mode: str = "client", enforce: bool = True) -> zenoh.Config:
+    """A secured session for a tool or a shore station: multicast scouting off, a peer
+    listens on an ephemeral loopback port. `enforce` loads the ACL too: a node only
+    filters what *it* receives, so a peer without it takes any mission identity's messages
+    from a direct link (a client's only link is the router, which enforces)."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("listen/endpoints",
+                      json.dumps(["tls/127.0.0.1:0"] if mode == "peer" else []))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if enforce:
+        conf.insert_json5("access_control", json.dumps(acl()))
+    return secure(conf, identity, pki)
+
+
+# -- a PKI for one vehicle (openssl) ----------------------------------------------------
+def _openssl(*args: str) -> None:
+    exe = shutil.which("openssl")
+    if exe is None:
+        raise SecurityError("openssl not found: install it (apt-get install openssl)")
+    r = subprocess.run([exe, *args], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SecurityError(f"openssl {args[0]} failed: {r.stderr.strip()}")
+
+
+def _private(path: Path) -> None:
+    os.chmod(path, 0o600)
+
+
+def make_pki(out: str | Path, roles: list[str] | None = None, *, days: int = 3650,
+             sans: dict[str, list[str]] | None = None, ca_dir: str | Path | None = None,
+             force: bool = False) -> list[Path]:
+    """A CA (reused if `ca_dir`/ca.key exists) and, for each role, `<role>.pem` (CN=role,
+    SAN 127.0.0.1 and localhost plus `sans[role]`, e.g. the router's shore address) and
+    `<role>.key` (P-256, mode 600), signed by it. Returns the files written."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cad = Path(ca_dir) if ca_dir else out / "ca-private"
+    cad.mkdir(parents=True, exist_ok=True)
+    os.chmod(cad, 0o700)
+    ca_key, ca_pem = cad / "ca.key", out / f"{CA_NAME}.pem"
+    written: list[Path] = []
+    if not ca_key.exists():
+        _openssl("genpkey", "-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256",
+                 "-out", str(ca_key))
+        _private(ca_key)
+        _openssl("req", "-x509", "-new", "-key", str(ca_key), "-sha256", "-days", str(days),
+                 "-subj", "/CN=isobath-ca", "-addext", "basicConstraints=critical,CA:TRUE",
+                 "-addext", "keyUsage=critical,keyCertSign,cRLSign", "-out", str(ca_pem))
+        written += [ca_key, ca_pem]
+    elif not ca_pem.exists():
+        _openssl("req", "-x509", "-new", "-key", str(ca_key), "-sha256", "-days", str(days),
+                 "-subj", "/CN=isobath-ca", "-addext", "basicConstraints=critical,CA:TRUE",
+                 "-addext", "keyUsage=critical,keyCertSign,cRLSign", "-out", str(ca_pem))
+        written.append(ca_pem)
+    for role in roles or list(ROLES):
+        if not role or any(c in role for c in "/\\ ,=\"'"):
+            raise SecurityError(f"bad role name {role!r}")
+        key, pem = out / f"{role}.key", out / f"{role}.pem"
+        if pem.exists() and not force:
+            continue
+        csr, ext = out / f"{role}.csr", out / f"{role}.ext"
+        alt = ["IP:127.0.0.1", "DNS:localhost", *((sans or {}).get(role, []))]
+        ext.write_text("basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\n"
+                       "extendedKeyUsage=serverAuth,clientAuth\n"
+                       f"subjectAltName={','.join(alt)}\n")
+        try:
+            _openssl("genpkey", "-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256",
+                     "-out", str(key))
+            _private(key)
+            _openssl("req", "-new", "-key", str(key), "-subj", f"/CN={role}", "-out", str(csr))
+            _openssl("x509", "-req", "-in", str(csr), "-CA", str(ca_pem), "-CAkey", str(ca_key),
+                     "-CAcreateserial", "-days", str(days), "-sha256", "-extfile", str(ext),
+                     "-out", str(pem))
+        finally:
+            csr.unlink(missing_ok=True)
+            ext.unlink(missing_ok=True)
+        written += [key, pem]
+    (out / "ca.srl").unlink(missing_ok=True)
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m common.security",
+                                description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="see docs/security.md")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("config", help="print configs/zenoh/field.json5 (generated from ROLES)")
+    c.add_argument("--out", help="write to this file instead of stdout")
+    k = sub.add_parser("pki", help="make a CA and a certificate + key per role (openssl)")
+    k.add_argument("dir", help="output directory (ca.pem, <role>.pem, <role>.key)")
+    k.add_argument("--roles", default=",".join(ROLES),
+                   help="comma-separated roles (default: every role of the ACL)")
+    k.add_argument("--router-san", action="append", default=[],
+                   help="extra subjectAltName of the router's certificate, the address "
+                        "shore connects to, e.g. IP:192.168.1.20 or DNS:auv690.local "
+                        "(repeatable)")
+    k.add_argument("--days", type=int, default=3650, help="validity (default 3650)")
+    k.add_argument("--ca-dir", help="where the CA's private key is (default DIR/ca-private; "
+                                    "move it off the board after issuing)")
+    k.add_argument("--force", action="store_true", help="reissue existing certificates")
+    args = p.parse_args(argv)
+    try:
+        if args.cmd == "config":
+            text = render_field_config()
+            if args.out:
+                Path(args.out).write_text(text)
+            else:
+                sys.stdout.write(text)
+        else:
+            files = make_pki(args.dir, [r for r in args.roles.split(",") if r],
+                             days=args.days, sans={"router": args.router_san},
+                             ca_dir=args.ca_dir, force=args.force)
+            for f in files:
+                print(f)
+    except SecurityError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
