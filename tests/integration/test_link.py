@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import collections
 import queue
+import select
 import socket
 import struct
 import threading
@@ -74,16 +75,19 @@ class PausableProxy:
             threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
 
     def _pump(self, src: socket.socket, dst: socket.socket) -> None:
-        src.settimeout(0.05)
+        # blocking sockets polled with select: a socket timeout would also apply to the
+        # other direction's sendall on the same socket and tear a slow link down
+        src.settimeout(None)
         while not self.stopping.is_set():
             if self.paused.is_set():
                 time.sleep(0.02)
                 continue
             try:
+                ready, _, _ = select.select([src], [], [], 0.05)
+                if not ready:
+                    continue
                 data = src.recv(65536)
-            except TimeoutError:
-                continue
-            except OSError:
+            except (OSError, ValueError):
                 break
             if not data:
                 break
