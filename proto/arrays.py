@@ -7,6 +7,7 @@ numpy dtype string, the shape, and the C-order bytes, so any client can rebuild 
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -48,7 +49,10 @@ def decode_array(m: Any, *, name: str = "array", ndim: int | None = None,
         raise ArrayError(f"{name}: shape must be a list of non-negative ints, got {shape!r}")
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ArrayError(f"{name}: data must be binary, got {type(data).__name__}")
-    count = int(np.prod(shape)) if shape else 1
+    if any(s > MAX_ELEMENTS for s in shape):
+        raise ArrayError(f"{name}: a dimension of shape {list(shape)} exceeds {MAX_ELEMENTS}")
+    # exact (Python ints): numpy's prod wraps around, e.g. [2**32, 2**32] -> 0
+    count = math.prod(shape)
     if count > MAX_ELEMENTS:
         raise ArrayError(f"{name}: {count} elements exceed the limit {MAX_ELEMENTS}")
     npdt = np.dtype(dt)

@@ -15,6 +15,22 @@ from proto.schema import Field, Message, ProtoError, message
 
 _f = Field
 
+# Plausibility bounds (validation only; DESIGN §3.1: a payload outside them is rejected with
+# a clear, counted error and never enters the map or reaches the vehicle).
+#: vehicle time `t` (s): from the vehicle's zero to ~317 years (a UNIX-time clock fits)
+MAX_TIME = 1e10
+#: |north|, |east| (m) in the mission's local NED frame (the Earth's size, ~1e7 m)
+MAX_COORD = 1e7
+#: |heading| (rad): within two turns, whatever the wrapping convention ([0, 2π), [-π, π])
+MAX_HEADING = 4 * np.pi
+#: |azimuth| (deg) of a DVL beam
+MAX_AZIMUTH_DEG = 360.0
+#: soundings in one batch (one DVL ping: at most one per beam, beam ids are |u1)
+MAX_BEAMS = 256
+_T = dict(lo=0.0, hi=MAX_TIME)
+_XY = dict(lo=-MAX_COORD, hi=MAX_COORD)
+_H = dict(lo=-MAX_HEADING, hi=MAX_HEADING)
+
 
 @message
 class Nav(Message):
@@ -22,8 +38,8 @@ class Nav(Message):
 
     NAME = "nav"
     FIELDS = (
-        _f("t", "float"), _f("north", "float"), _f("east", "float"),
-        _f("depth", "float", lo=-10.0, hi=11000.0), _f("heading", "float"),
+        _f("t", "float", **_T), _f("north", "float", **_XY), _f("east", "float", **_XY),
+        _f("depth", "float", lo=-10.0, hi=11000.0), _f("heading", "float", **_H),
         _f("pitch", "float", lo=-np.pi, hi=np.pi), _f("roll", "float", lo=-np.pi, hi=np.pi),
         _f("speed", "float", lo=-20.0, hi=20.0),
     )
@@ -40,11 +56,11 @@ class Dvl(Message):
 
     NAME = "dvl"
     FIELDS = (
-        _f("t", "float"), _f("ping", "int", lo=0),
+        _f("t", "float", **_T), _f("ping", "int", lo=0),
         _f("ranges", "array", ndim=1, length=4, dtype="<f8", allow_nan=True),
         _f("valid", "array", ndim=1, length=4, dtype="|u1"),
         _f("janus_deg", "float", lo=0.0, hi=89.0),
-        _f("azimuths_deg", "floats", length=4),
+        _f("azimuths_deg", "floats", length=4, lo=-MAX_AZIMUTH_DEG, hi=MAX_AZIMUTH_DEG),
     )
 
 
@@ -59,8 +75,8 @@ class Soundings(Message):
 
     NAME = "soundings"
     FIELDS = (
-        _f("t", "float"), _f("ping", "int", lo=-1),
-        _f("points", "array", ndim=2, cols=2, dtype="<f8"),
+        _f("t", "float", **_T), _f("ping", "int", lo=-1),
+        _f("points", "array", ndim=2, cols=2, dtype="<f8", **_XY),
         _f("depths", "array", ndim=1, dtype="<f8"),
         _f("beams", "array", ndim=1, dtype="|u1"),
     )
@@ -70,6 +86,9 @@ class Soundings(Message):
         if self.depths.shape[0] != n or self.beams.shape[0] != n:
             raise ProtoError(f"soundings: points, depths and beams lengths differ "
                              f"({n}, {self.depths.shape[0]}, {self.beams.shape[0]})")
+        if n > MAX_BEAMS:
+            raise ProtoError(f"soundings: {n} soundings from one ping; a ping has at most "
+                             f"{MAX_BEAMS} beams")
 
 
 @message
@@ -100,8 +119,8 @@ class Sample(Message):
 
     NAME = "sample"
     FIELDS = (
-        _f("seq", "int", lo=1), _f("t", "float"), _f("north", "float"), _f("east", "float"),
-        _f("depth", "float"),
+        _f("seq", "int", lo=1), _f("t", "float", **_T), _f("north", "float", **_XY),
+        _f("east", "float", **_XY), _f("depth", "float", lo=0.0, hi=11000.0),
     )
 
 
@@ -111,8 +130,8 @@ class Watermark(Message):
     number of soundings ingested so far."""
 
     NAME = "watermark"
-    FIELDS = (_f("t", "float"), _f("seq", "int", lo=0),
-              _f("soundings", "int", required=False, default=0))
+    FIELDS = (_f("t", "float", **_T), _f("seq", "int", lo=0),
+              _f("soundings", "int", required=False, default=0, lo=0))
 
 
 @message
@@ -120,7 +139,7 @@ class PredictRequest(Message):
     """Query payload of auv/V/map/predict: points (n, 2) north/east."""
 
     NAME = "predict_request"
-    FIELDS = (_f("points", "array", ndim=2, cols=2, dtype="<f8"),)
+    FIELDS = (_f("points", "array", ndim=2, cols=2, dtype="<f8", **_XY),)
 
 
 @message
@@ -212,10 +231,10 @@ class Segment(Message):
     NAME = "segment"
     FRAME_TYPE = None
     FIELDS = (
-        _f("seq", "int", lo=1), _f("step", "int", lo=0), _f("t", "float"),
-        _f("start", "floats", length=2), _f("end", "floats", length=2),
-        _f("heading", "float"), _f("speed", "float", lo=0.05, hi=10.0),
-        _f("depth", "float", lo=0.0, hi=500.0), _f("valid_until", "float"),
+        _f("seq", "int", lo=1), _f("step", "int", lo=0), _f("t", "float", **_T),
+        _f("start", "floats", length=2, **_XY), _f("end", "floats", length=2, **_XY),
+        _f("heading", "float", **_H), _f("speed", "float", lo=0.05, hi=10.0),
+        _f("depth", "float", lo=0.0, hi=500.0), _f("valid_until", "float", hi=MAX_TIME),
         _f("final", "bool", required=False, default=False),
         _f("contingency", "bool", required=False, default=False),
     )
@@ -231,14 +250,15 @@ class Epoch(Message):
 
     NAME = "epoch"
     FIELDS = (
-        _f("step", "int", lo=0), _f("t", "float"), _f("root", "floats", length=3),
+        _f("step", "int", lo=0), _f("t", "float", **_T),
+        _f("root", "floats", length=3, **_XY),
         _f("planner", "str"), _f("horizon", "int", lo=0), _f("chosen_value", "float"),
         _f("remainder_value", "float", required=False),
         _f("lawnmower_value", "float"), _f("iterations", "int", lo=0),
         _f("plan_time_s", "float", lo=0.0),
-        _f("path", "array", ndim=2, cols=3, dtype="<f8"),
+        _f("path", "array", ndim=2, cols=3, dtype="<f8", **_XY),
         _f("segment", "int", lo=1),
-        _f("terminal", "array", ndim=2, cols=3, dtype="<f8", required=False),
+        _f("terminal", "array", ndim=2, cols=3, dtype="<f8", required=False, **_XY),
         _f("mission_steps", "int", required=False, default=0, lo=0),
     )
 
@@ -250,7 +270,7 @@ class Bound(Message):
 
     NAME = "bound"
     FIELDS = (
-        _f("step", "int", lo=0), _f("t", "float"), _f("realized_reward", "float"),
+        _f("step", "int", lo=0), _f("t", "float", **_T), _f("realized_reward", "float"),
         _f("cumulative_reward", "float"), _f("bound_to_go", "float"),
         _f("certified_bound", "float"),
     )
@@ -268,9 +288,9 @@ class VehicleEvent(Message):
 
     NAME = "vehicle_event"
     FIELDS = (
-        _f("t", "float"), _f("kind", "str", choices=EVENT_KINDS),
+        _f("t", "float", **_T), _f("kind", "str", choices=EVENT_KINDS),
         _f("seq", "int", required=False, lo=0), _f("step", "int", required=False, lo=0),
-        _f("north", "float", required=False), _f("east", "float", required=False),
+        _f("north", "float", required=False, **_XY), _f("east", "float", required=False, **_XY),
         _f("detail", "str", required=False, default=""),
     )
 

@@ -22,6 +22,8 @@ import numpy as np
 from proto.arrays import ArrayError, decode_array, encode_array
 
 MAX_PAYLOAD = 16 * 1024 * 1024
+#: every "int" field is a signed 64-bit integer (msgpack also carries up to 2**64 - 1)
+INT_MIN, INT_MAX = -(2**63), 2**63 - 1
 T = TypeVar("T", bound="Message")
 
 
@@ -74,8 +76,12 @@ def _decode_value(msg: str, f: Field, x: Any) -> Any:
     if k == "int":
         if isinstance(x, bool) or not isinstance(x, int):
             raise ProtoError(f"{msg}.{f.name}: expected an integer, got {type(x).__name__}")
-        if f.lo is not None and x < f.lo:
-            raise ProtoError(f"{msg}.{f.name}: {x} is below the minimum {f.lo}")
+        if x < (INT_MIN if f.lo is None else f.lo):
+            raise ProtoError(f"{msg}.{f.name}: {x} is below the minimum "
+                             f"{INT_MIN if f.lo is None else f.lo}")
+        if x > (INT_MAX if f.hi is None else f.hi):
+            raise ProtoError(f"{msg}.{f.name}: {x} is above the maximum "
+                             f"{INT_MAX if f.hi is None else f.hi}")
         return x
     if k == "str":
         if not isinstance(x, str):
@@ -103,15 +109,38 @@ def _decode_value(msg: str, f: Field, x: Any) -> Any:
         if f.length is not None and a.shape[0] != f.length:
             raise ProtoError(f"{msg}.{f.name}: expected {f.length} rows, got {a.shape[0]}")
         if f.dtype is not None:
-            a = a.astype(np.dtype(f.dtype), copy=False)
+            a = _convert(msg, f, a)
         if a.dtype.kind == "f" and not f.allow_nan and a.size and not np.isfinite(a).all():
             raise ProtoError(f"{msg}.{f.name}: contains NaN or inf")
+        if a.size and a.dtype.kind in "fiu" and (f.lo is not None or f.hi is not None):
+            with np.errstate(invalid="ignore"):     # NaN (where allowed) is not compared
+                if f.lo is not None and (a < f.lo).any():
+                    raise ProtoError(f"{msg}.{f.name}: a value is below the minimum {f.lo}")
+                if f.hi is not None and (a > f.hi).any():
+                    raise ProtoError(f"{msg}.{f.name}: a value is above the maximum {f.hi}")
         return a
     if k == "map":
         if not isinstance(x, dict):
             raise ProtoError(f"{msg}.{f.name}: expected a map, got {type(x).__name__}")
         return x
     return x
+
+
+def _convert(msg: str, f: Field, a: np.ndarray) -> np.ndarray:
+    """`a` as the field's dtype. A conversion to an integer or bool dtype must be exact
+    (no NaN, fraction, overflow or wrap-around: [300, -1] is not a |u1 array)."""
+    target = np.dtype(f.dtype)
+    if a.dtype == target:
+        return a
+    if target.kind not in "iub":
+        return a.astype(target)
+    with np.errstate(invalid="ignore", over="ignore"):
+        b = a.astype(target)
+        exact = bool(np.array_equal(b, a))
+    if not exact:
+        raise ProtoError(f"{msg}.{f.name}: {a.dtype.str} values do not convert exactly to "
+                         f"{target.str}")
+    return b
 
 
 def _encode_value(f: Field, x: Any) -> Any:

@@ -22,12 +22,15 @@ import threading
 import time
 from typing import Any
 
+import numpy as np
+
+from common.area import Area
 from common.bus import Runtime
 from proto import frames as fr
 from proto import keys
 from proto import messages as msg
 from services.gateway.core.datalink import RxSequence
-from services.gateway.core.segments import LinkSegment, SegmentBook
+from services.gateway.core.segments import LinkSegment, SegmentBook, check_plan, check_segment
 
 log = logging.getLogger("isobath.gateway")
 
@@ -47,6 +50,8 @@ class GatewayNode:
         self.vehicle = cfg["mission"]["vehicle"]
         self.host, self.port = host, port
         self.book = SegmentBook()
+        poly = cfg.get("area", {}).get("polygon")
+        self.area = Area(np.asarray(poly, float)) if poly else None
         self.rx = RxSequence()
         self._counters: dict[str, int] = {}
         self.vehicle_time: float | None = None
@@ -279,12 +284,30 @@ class GatewayNode:
             self._count("data_acks_sent")
 
     # -- segments ---------------------------------------------------------------------------
+    def _refuse(self, what: str, code: str, text: str) -> None:
+        """Count and log a planner message that decoded but must not reach the vehicle."""
+        k = f"rejected.{what}.{code}"
+        self._count(k)
+        n = self._counters[k]
+        if n <= 20 or n % 1000 == 0:
+            log.error("refused planner %s (#%d): %s", what, n, text)
+
     def on_segment(self, key: str, payload: bytes) -> None:
         seg = self.rt.decode(msg.Segment, payload, key)
         if seg is None:
             return
+        bad = check_segment(seg, self.area)
+        if bad is not None:
+            self._refuse("segment", *bad)
+            self._event("segment_rejected", seq=seg.seq, step=seg.step,
+                        detail=f"refused by the gateway: {bad[1]}")
+            return
         outcome, ls = self.book.take(seg)
         if outcome == "duplicate":
+            n = self.book.counters.get("segment_not_increasing", 0)
+            if n <= 20 or n % 1000 == 0:
+                log.info("planner segment %d not above the last taken (%d): a re-send or "
+                         "duplicate, not sent again (#%d)", seg.seq, self.book.last_taken, n)
             if ls is not None and ls.acked:
                 # the planner missed the acceptance: tell it again (idempotent)
                 self._segment_event("segment_accepted", ls, detail="again")
@@ -305,8 +328,13 @@ class GatewayNode:
 
     def on_epoch(self, key: str, payload: bytes) -> None:
         ep = self.rt.decode(msg.Epoch, payload, key)
-        if ep is not None:
-            self.book.epoch(ep)
+        if ep is None:
+            return
+        bad = check_plan(ep, self.area)
+        if bad is not None:
+            self._refuse("epoch", *bad)
+            return
+        self.book.epoch(ep)
 
     def _flush_segments(self) -> None:
         if not (self._connected and self._hello):

@@ -17,11 +17,15 @@ from proto import keys
 from proto import messages as msg
 from proto.schema import ProtoError
 from services.mapping.core import MappingCore, Sample
+from services.mapping.core.core import MAX_DEPTH
 from services.mapping.journal import Journal
 
 log = logging.getLogger("isobath.mapping")
 GAP_WAIT_S = 0.3
 HISTORY_RETRY_S = 1.0
+#: points per predict query (~1.5 s of the work loop on a loaded 2-core machine); a larger
+#: query gets an error reply asking to split it
+MAX_PREDICT_POINTS = 200_000
 
 
 def make_core(cfg: dict[str, Any]) -> MappingCore:
@@ -52,6 +56,7 @@ class MappingNode:
         self._gap_since: float | None = None
         self._history_asked: float | None = None
         self._catching_up = False
+        self._rejected_batches = 0          # batches with soundings the core rejected
         self.journal: Journal | None = None
         path = journal or cfg["mapping"]["journal"]
         if path:
@@ -140,6 +145,11 @@ class MappingNode:
     def _offer(self, s: msg.Soundings, authoritative: bool = False) -> None:
         if self.last_ping is not None and (s.ping <= self.last_ping or s.t <= self.last_batch_t):
             self.rt.counters["batches_duplicate"] += 1
+            n = self.rt.counters["batches_duplicate"]
+            if n <= 20 or n % 1000 == 0:
+                log.warning("dropped soundings batch ping %d t=%.3f (#%d): not after the last "
+                            "processed (ping %d t=%.3f): a duplicate, or time going backwards",
+                            s.ping, s.t, n, self.last_ping, self.last_batch_t)
             return
         if not authoritative and self._catching_up:
             self._early[s.ping] = s          # live batches wait for the history answer
@@ -160,7 +170,18 @@ class MappingNode:
         self.last_batch_t = s.t
         self.last_ping = s.ping
         self.soundings_in += len(s.depths)
+        c = self.core.counters
+        bad0 = c["rejected_nonfinite"] + c["rejected_depth"] + c["rejected_outside"]
         retained = self.core.ingest(s.t, s.points, s.depths) if len(s.depths) else []
+        bad = c["rejected_nonfinite"] + c["rejected_depth"] + c["rejected_outside"] - bad0
+        if bad:
+            self._rejected_batches += 1
+            if self._rejected_batches <= 20 or self._rejected_batches % 1000 == 0:
+                log.warning("soundings batch ping %d t=%.3f: %d of %d soundings rejected "
+                            "(non-finite, depth outside (0, %g] m, or outside the area; "
+                            "totals %d/%d/%d)", s.ping, s.t, bad, len(s.depths), MAX_DEPTH,
+                            c["rejected_nonfinite"], c["rejected_depth"],
+                            c["rejected_outside"])
         if self.journal is not None:   # write-ahead: durable before it is published
             self.journal.append(s.t, s.ping, [(x.seq, x.t, x.north, x.east, x.depth)
                                              for x in retained], len(s.depths))
@@ -172,16 +193,31 @@ class MappingNode:
         self.pub_watermark.put(msg.Watermark(t=self.vehicle_time, seq=self.core.last_seq,
                                              soundings=self.soundings_in).encode())
 
+    def _reject_query(self, q: zenoh.Query, name: str, err: Exception) -> None:
+        """Count, log and answer a bad query with an error reply (never a silent drop)."""
+        self.rt.counters[f"rejected.{name}"] += 1
+        n = self.rt.counters[f"rejected.{name}"]
+        if n <= 20 or n % 1000 == 0:
+            log.warning("rejected %s (#%d): %s", name, n, err)
+        bus.reply_error(q, str(err))
+
     def on_predict(self, q: zenoh.Query) -> None:
         try:
             if q.payload is None:
                 raise ProtoError("predict_request: the query carries no payload")
             req = msg.PredictRequest.decode(q.payload.to_bytes())
+            if len(req.points) > MAX_PREDICT_POINTS:
+                raise ProtoError(f"predict_request.points: {len(req.points)} points exceed "
+                                 f"{MAX_PREDICT_POINTS} per query; split the query")
         except ProtoError as e:
-            self.rt.counters["rejected.predict_request"] += 1
-            bus.reply_error(q, str(e))
+            self._reject_query(q, "predict_request", e)
             return
-        mean, std = self.core.predict(req.points)
+        try:
+            mean, std = self.core.predict(req.points)
+        except Exception as e:   # an answer, not a hung query, whatever the points
+            log.exception("predict failed")
+            self._reject_query(q, "predict_request", ProtoError(f"predict failed: {e}"))
+            return
         bus.reply(q, msg.PredictReply(mean=mean, std=std, seq=self.core.last_seq))
 
     def on_snapshot(self, q: zenoh.Query) -> None:
@@ -190,8 +226,7 @@ class MappingNode:
             try:
                 after = msg.SnapshotRequest.decode(q.payload.to_bytes()).after
             except ProtoError as e:
-                self.rt.counters["rejected.snapshot_request"] += 1
-                bus.reply_error(q, str(e))
+                self._reject_query(q, "snapshot_request", e)
                 return
         snap = self.core.snapshot()
         sel = np.asarray(snap["seqs"]) > after

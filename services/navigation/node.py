@@ -76,6 +76,13 @@ class NavigationNode:
     def _count(self, k: str, n: int = 1) -> None:
         self._counters[k] = self._counters.get(k, 0) + n
 
+    def _drop(self, k: str, what: str) -> None:
+        """Count a dropped input and log it (the first 20, then every 1000th)."""
+        self._count(k)
+        n = self._counters[k]
+        if n <= 20 or n % 1000 == 0:
+            log.warning("dropped %s (%s #%d)", what, k, n)
+
     @property
     def counters(self) -> dict[str, int]:
         c = {f"qc.{k}": int(v) for k, v in self.core.counters.items()}
@@ -189,6 +196,8 @@ class NavigationNode:
             after = msg.HistoryRequest.decode(q.payload.to_bytes()).after
         except Exception as e:
             self.rt.counters["rejected.history_request"] += 1
+            log.warning("rejected history query (#%d): %s",
+                        self.rt.counters["rejected.history_request"], e)
             bus.reply_error(q, str(e))
             return
         batches = [b for t, b in self._history if t > after]
@@ -214,7 +223,8 @@ class NavigationNode:
         if n is None:
             return
         if n.t <= self._last_nav_t:
-            self._count("nav_duplicates")
+            self._drop("nav_duplicates", f"nav t={n.t:.3f}: not after the last nav "
+                       f"t={self._last_nav_t:.3f} (a duplicate, or time going backwards)")
             return
         self._last_nav_t = n.t
         self.vehicle_time = n.t
@@ -228,7 +238,8 @@ class NavigationNode:
         if d is None:
             return
         if self._last_ping is not None and d.ping <= self._last_ping:
-            self._count("dvl_duplicates")
+            self._drop("dvl_duplicates", f"dvl ping {d.ping} (t={d.t:.3f}): not after the last "
+                       f"ping {self._last_ping} (a duplicate)")
             return
         self._last_ping = d.ping
         # pings that waited too long for their nav are published (empty), never dropped

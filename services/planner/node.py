@@ -38,11 +38,13 @@ import msgpack
 import numpy as np
 import zenoh
 
+from common import bus
 from common.bus import Runtime
 from common.gp import SampleSet
 from common.records import RecordFile
 from proto import keys
 from proto import messages as msg
+from proto.schema import ProtoError, unpack
 from services.logger.node import decode_reply, recent_key
 from services.planner.core import PlanResult, State
 from services.planner.engine import RecedingHorizon, prefix_set
@@ -84,6 +86,22 @@ def query_records(session: zenoh.Session, vehicle: str, timeout: float = 2.0
                 return {k: list(m.get(k, [])) for k in ("epochs", "bounds", "segments")}
     return None
 
+def records_request_problem(payload: bytes) -> str | None:
+    """Why a `plan/records` query payload is bad, or None (empty, or a map with `v` 1)."""
+    if not payload:
+        return None
+    try:
+        m = unpack(payload, "records_request")
+    except ProtoError as e:
+        return str(e)
+    if not isinstance(m, dict):
+        return f"records_request: payload is not a map but {type(m).__name__}"
+    v = m.get("v")
+    if isinstance(v, bool) or not isinstance(v, int) or v != 1:
+        return f"records_request: schema version {v!r} not supported (this build reads 1)"
+    return None
+
+
 class PlannerNode:
     def __init__(self, cfg: dict[str, Any], planner_kind: str | None = None,
                  state: str | None = None) -> None:
@@ -116,7 +134,7 @@ class PlannerNode:
         self._last_tick: float | None = None
         self._reconcile_asked: float | None = None
         self.vehicle_time: float | None = None
-        self.counters: dict[str, int] = {}
+        self._counters: dict[str, int] = {}
         self.journal: RecordFile | None = None
         path = state if state is not None else os.environ.get(STATE_ENV, "")
         if path:
@@ -129,7 +147,12 @@ class PlannerNode:
                      len(self.rh.bounds), self.journal.truncated_bytes)
 
     def _count(self, k: str, n: int = 1) -> None:
-        self.counters[k] = self.counters.get(k, 0) + n
+        self._counters[k] = self._counters.get(k, 0) + n
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """The heartbeat's counters, with the replica's last seq (`replica_seq`)."""
+        return {**self._counters, "replica_seq": self.last_seq}
 
     # -- state journal ----------------------------------------------------------------------
     def _header(self) -> dict[str, Any]:
@@ -220,6 +243,10 @@ class PlannerNode:
             return
         if s.seq <= self.last_seq:
             self._count("sample_duplicates")
+            n = self._counters["sample_duplicates"]
+            if n <= 20 or n % 1000 == 0:
+                log.warning("dropped sample seq %d: the replica already holds it (last seq %d; "
+                            "#%d)", s.seq, self.last_seq, n)
             return
         if s.seq != self.last_seq + 1:
             self._count("sample_gaps")
@@ -325,6 +352,15 @@ class PlannerNode:
         return False
 
     def on_records(self, q: zenoh.Query) -> None:
+        """The records so far. The query takes no parameters: an optional payload must be a
+        msgpack map with `v` 1 (anything else gets an error reply)."""
+        why = records_request_problem(q.payload.to_bytes() if q.payload is not None else b"")
+        if why is not None:
+            self._count("rejected.records_request")
+            log.warning("rejected plan/records query (#%d): %s",
+                        self._counters["rejected.records_request"], why)
+            bus.reply_error(q, why)
+            return
         out = {"v": 1, "epochs": [self._epoch_payloads[sq] for sq in sorted(self._epoch_payloads)],
                "bounds": list(self._bound_payloads),
                "segments": [self.segments[sq].encode() for sq in sorted(self.segments)]}

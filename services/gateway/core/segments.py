@@ -12,6 +12,10 @@ Rules (DESIGN §6, proto/LINK.md "Segments" and "Contingency"):
 - a segment is never sent stale: not after its `valid_until` vehicle time;
 - a segment is sent until acknowledged (once per connection, again after a reconnect), and
   never again once acknowledged (or once the vehicle's hello says it holds it);
+- checked on arrival (`check_segment`, `check_plan`): a planner segment, and every step of
+  a plan (the contingency), must be one the vehicle accepts (length 0.5..2000 m, inside
+  the operational area; proto/LINK.md "Segments") and have a link seq that fits the link's
+  64-bit integers; one that does not is refused before it is taken (its seq is not used);
 - contingency: when the vehicle is at (or, outside lockstep, about to reach) the end of
   its last segment and nothing newer is pending, the next step of the last plan received
   (its `Epoch`: the short path's remainder, then the terminal lawnmower) is sent as a
@@ -28,14 +32,56 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.area import Area
 from proto.frames import LINK_SEQ_STRIDE
 from proto.messages import Epoch, Segment
+from proto.schema import INT_MAX
 
 #: contingency segments are valid for this multiple of their driving time, plus a margin
 VALID_FACTOR = 3.0
 VALID_MARGIN_S = 60.0
 #: the first state of a plan's path must be within this of its segment's end (m)
 PLAN_MATCH_M = 1.0
+#: the vehicle's limits on a segment's length (m; proto/LINK.md "Segments")
+MIN_SEGMENT_M = 0.5
+MAX_SEGMENT_M = 2000.0
+
+
+def _line_problem(start: object, end: object, area: Area | None) -> tuple[str, str] | None:
+    a = np.asarray(start, float).reshape(2)
+    b = np.asarray(end, float).reshape(2)
+    length = float(np.hypot(*(b - a)))
+    if not MIN_SEGMENT_M <= length <= MAX_SEGMENT_M:
+        return "length", (f"length {length:.2f} m outside {MIN_SEGMENT_M}..{MAX_SEGMENT_M} m "
+                          f"(from {a.tolist()} to {b.tolist()})")
+    if area is not None and not area.segment_inside(a, b):
+        return "outside_area", f"from {a.tolist()} to {b.tolist()} leaves the operational area"
+    return None
+
+
+def check_segment(seg: Segment, area: Area | None, stride: int = LINK_SEQ_STRIDE
+                  ) -> tuple[str, str] | None:
+    """(reason code, text) when a planner segment must not go to the vehicle, else None:
+    its link seq does not fit a 64-bit integer, or the vehicle would reject it."""
+    if (seg.seq + 1) * stride - 1 > INT_MAX:
+        return "seq_range", (f"seq {seg.seq} has no link seq (the largest planner seq is "
+                             f"{(INT_MAX + 1) // stride - 1})")
+    return _line_problem(seg.start, seg.end, area)
+
+
+def check_plan(ep: Epoch, area: Area | None) -> tuple[str, str] | None:
+    """(reason code, text) when a plan (an epoch's root, path and terminal) holds a step the
+    vehicle would reject (so it cannot be the contingency), else None."""
+    parts = [np.asarray(ep.root, float).reshape(1, 3),
+             np.asarray(ep.path, float).reshape(-1, 3)]
+    if ep.terminal is not None:
+        parts.append(np.asarray(ep.terminal, float).reshape(-1, 3))
+    states = np.vstack(parts)
+    for i in range(1, len(states)):
+        bad = _line_problem(states[i - 1][1:], states[i][1:], area)
+        if bad is not None:
+            return bad[0], f"step {i}: {bad[1]}"
+    return None
 
 
 @dataclass
