@@ -214,7 +214,9 @@ class Runtime:
         """Decode a payload; on failure count `rejected.<message>` and log, return None."""
         try:
             return cls.decode(payload)
-        except ProtoError as e:
+        except Exception as e:   # ProtoError, or a decoder bug: a rejection either way
+            if not isinstance(e, ProtoError):
+                self.counters[f"rejected_unexpected.{cls.NAME}"] += 1
             self.counters[f"rejected.{cls.NAME}"] += 1
             n = self.counters[f"rejected.{cls.NAME}"]
             if n <= 20 or n % 1000 == 0:

@@ -19,12 +19,12 @@ from typing import Any
 import zenoh
 
 from common import config as mcfg
+from common.queries import query_records
 from isobath import procs
 from isobath.summary import build_summary, write_outputs
 from isobath.view import MissionView
 from proto import keys
 from proto import messages as msg
-from services.planner.node import query_records
 
 REPO = procs.REPO
 DEFAULT_CONFIG = REPO / "configs" / "claytor.toml"
@@ -105,17 +105,17 @@ class Follower(MissionView):
             return 0
         n = 0
         seen = {s.seq for s in self.segments}
-        for p in rec["epochs"]:
+        for p in rec.epochs:
             e = msg.Epoch.decode(p)
             if e.step not in self.epochs:
                 self.epochs[e.step] = e
                 n += 1
-        for p in rec["bounds"]:
+        for p in rec.bounds:
             b = msg.Bound.decode(p)
             if b.step not in self.bounds:
                 self.bounds[b.step] = b
                 n += 1
-        for p in rec["segments"]:
+        for p in rec.segments:
             sg = msg.Segment.decode(p)
             if sg.seq not in seen:
                 self.segments.append(sg)

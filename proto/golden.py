@@ -31,6 +31,13 @@ def examples() -> dict[str, Message]:
     dvl = dict(t=12.3, ping=123, ranges=np.array([22.5, 23.0, np.nan, 21.75]),
                valid=np.array([1, 1, 0, 1], np.uint8), janus_deg=30.0,
                azimuths_deg=(45.0, 135.0, 225.0, 315.0))
+    epoch = m.Epoch(step=6, t=112.5, root=(0.0, 30.0, 0.0), planner="mcts-tr", horizon=5,
+                    chosen_value=12.5, remainder_value=12.0, lawnmower_value=8.0,
+                    iterations=300, plan_time_s=0.42,
+                    path=np.array([[0.0, 60.0, 0.0], [1.5707963267948966, 60.0, 30.0]]),
+                    segment=7, terminal=np.zeros((0, 3)), mission_steps=100)
+    bound = m.Bound(step=6, t=131.25, realized_reward=1.25, cumulative_reward=9.5,
+                    bound_to_go=40.0, certified_bound=49.5)
     return {
         "bus.nav": m.Nav(**nav),
         "bus.dvl": m.Dvl(**dvl),
@@ -40,6 +47,17 @@ def examples() -> dict[str, Message]:
         "bus.history": m.History(batches=[m.Soundings(
             t=12.3, ping=123, points=pts, depths=np.array([19.5, 20.0]),
             beams=np.array([0, 1], np.uint8)).encode()], complete=True),
+        "bus.log_recent_request": m.LogRecentRequest(
+            keys=["auv/690/nav", "auv/690/dvl"], since=12.0, last=["auv/690/soundings"]),
+        "bus.log_recent": m.LogRecent(
+            items=[("auv/690/nav", m.Nav(**nav).encode()), ("auv/690/dvl", m.Dvl(**dvl).encode())],
+            last={"auv/690/soundings": m.Soundings(
+                t=12.3, ping=123, points=pts, depths=np.array([19.5, 20.0]),
+                beams=np.array([0, 1], np.uint8)).encode()},
+            complete=True),
+        "bus.records_request": m.RecordsRequest(),
+        "bus.records": m.Records(epochs=[epoch.encode()], bounds=[bound.encode()],
+                                 segments=[m.Segment(**seg).encode()]),
         "bus.sample": m.Sample(seq=42, t=12.3, north=10.0, east=-20.0, depth=19.5),
         "bus.watermark": m.Watermark(t=12.3, seq=42, soundings=480),
         "bus.predict_request": m.PredictRequest(points=pts),
@@ -56,13 +74,8 @@ def examples() -> dict[str, Message]:
         "bus.isobath": m.Isobath(t=12.3, seq=42, level=15.0,
                                  lines=[np.array([[0.0, 5.0], [10.0, 7.5]])]),
         "bus.segment": m.Segment(**seg),
-        "bus.epoch": m.Epoch(step=6, t=112.5, root=(0.0, 30.0, 0.0), planner="mcts-tr",
-                             horizon=5, chosen_value=12.5, remainder_value=12.0,
-                             lawnmower_value=8.0, iterations=300, plan_time_s=0.42,
-                             path=np.array([[0.0, 60.0, 0.0], [1.5707963267948966, 60.0, 30.0]]),
-                             segment=7, terminal=np.zeros((0, 3)), mission_steps=100),
-        "bus.bound": m.Bound(step=6, t=131.25, realized_reward=1.25, cumulative_reward=9.5,
-                             bound_to_go=40.0, certified_bound=49.5),
+        "bus.epoch": epoch,
+        "bus.bound": bound,
         "bus.vehicle_event": m.VehicleEvent(t=131.25, kind="segment_reached", seq=7, step=6,
                                             north=60.0, east=0.0, detail=""),
         "bus.heartbeat": m.Heartbeat(service="mapping", pid=1234, wall=1.7e9, loops=10,

@@ -7,6 +7,7 @@ Arrays travel as DESIGN §3.1 array maps (see `proto.arrays`).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -111,6 +112,54 @@ class History(Message):
         if not isinstance(self.batches, list) or not all(
                 isinstance(b, (bytes, bytearray)) for b in self.batches):
             raise ProtoError("history.batches: expected a list of binary payloads")
+
+
+@message
+class LogRecentRequest(Message):
+    """Query payload of auv/V/log/recent (the logger), every field optional; an empty query
+    payload means this message with its defaults (it asks for nothing).
+
+    keys: the keys whose recorded payloads are wanted, those with vehicle time t >= `since`
+    (s; -inf, the default, for all the logger still holds); last: keys whose latest recorded
+    payload is wanted."""
+
+    NAME = "log_recent_request"
+    FIELDS = (
+        _f("keys", "strs", required=False, default=()),
+        _f("since", "float", required=False, default=-math.inf, allow_inf=True),
+        _f("last", "strs", required=False, default=()),
+    )
+
+
+@message
+class LogRecent(Message):
+    """Reply of auv/V/log/recent: `items` the recorded (key, payload) on the asked keys, in
+    the order they were recorded; `last` key → the latest payload, for the asked keys that
+    have one; `complete` False when the logger has already forgotten part of what was asked
+    (older than its ring) or cannot hold a key at all. Payloads are the raw messages of
+    their keys (DESIGN §3.2), each validated by the logger before it kept it."""
+
+    NAME = "log_recent"
+    FIELDS = (_f("items", "keyed_blobs"), _f("last", "blob_map"), _f("complete", "bool"))
+
+
+@message
+class RecordsRequest(Message):
+    """Query payload of auv/V/plan/records (the planner), optional: an empty query payload
+    means this message. It has no parameters yet."""
+
+    NAME = "records_request"
+    FIELDS = ()
+
+
+@message
+class Records(Message):
+    """Reply of auv/V/plan/records: the planner's record so far, as the encoded payloads it
+    published — `epochs` (Epoch, by segment seq), `bounds` (Bound, by step) and `segments`
+    (Segment, by seq)."""
+
+    NAME = "records"
+    FIELDS = (_f("epochs", "blobs"), _f("bounds", "blobs"), _f("segments", "blobs"))
 
 
 @message

@@ -35,11 +35,17 @@ class ProtoError(ValueError):
 class Field:
     """One field of a message.
 
-    kind: "float" | "int" | "str" | "bool" | "array" | "floats" | "map" | "any"
-    - "float": finite unless `allow_nan`; ints are accepted and converted.
+    kind: "float" | "int" | "str" | "bool" | "array" | "floats" | "map" | "strs" | "blobs" |
+    "keyed_blobs" | "blob_map" | "any"
+    - "float": finite unless `allow_nan` (NaN and ±inf) or `allow_inf` (±inf only); ints are
+      accepted and converted.
     - "array": DESIGN §3.1 array map; `ndim`, `cols` (size of the last axis), `dtype`.
     - "floats": a short list of floats of length `length` (e.g. a [north, east] point).
     - "str": optionally one of `choices`.
+    - "strs": a list of strings (decoded as a list).
+    - "blobs": a list of binary payloads (e.g. encoded messages), decoded as a list of bytes.
+    - "keyed_blobs": a list of [str, binary] pairs, decoded as a list of (str, bytes).
+    - "blob_map": a map of str → binary, decoded as a dict.
     """
 
     name: str
@@ -52,6 +58,7 @@ class Field:
     length: int | None = None
     choices: tuple[str, ...] | None = None
     allow_nan: bool = False
+    allow_inf: bool = False
     lo: float | None = None
     hi: float | None = None
 
@@ -60,8 +67,9 @@ def _check_float(msg: str, f: Field, x: Any) -> float:
     if isinstance(x, bool) or not isinstance(x, (int, float)):
         raise ProtoError(f"{msg}.{f.name}: expected a number, got {type(x).__name__}")
     x = float(x)
-    if not f.allow_nan and not math.isfinite(x):
-        raise ProtoError(f"{msg}.{f.name}: must be finite, got {x}")
+    if not f.allow_nan and not math.isfinite(x) and not (f.allow_inf and math.isinf(x)):
+        what = "a number or ±inf" if f.allow_inf else "finite"
+        raise ProtoError(f"{msg}.{f.name}: must be {what}, got {x}")
     if f.lo is not None and x < f.lo:
         raise ProtoError(f"{msg}.{f.name}: {x} is below the minimum {f.lo}")
     if f.hi is not None and x > f.hi:
@@ -123,6 +131,36 @@ def _decode_value(msg: str, f: Field, x: Any) -> Any:
         if not isinstance(x, dict):
             raise ProtoError(f"{msg}.{f.name}: expected a map, got {type(x).__name__}")
         return x
+    if k == "strs":
+        return [_check_item(msg, f, i, s, str, "a string") for i, s in enumerate(_list(msg, f, x))]
+    if k == "blobs":
+        return [_check_item(msg, f, i, b, bytes, "binary") for i, b in enumerate(_list(msg, f, x))]
+    if k == "keyed_blobs":
+        out = []
+        for i, pair in enumerate(_list(msg, f, x)):
+            if not isinstance(pair, (list, tuple)) or len(pair) != 2:
+                raise ProtoError(f"{msg}.{f.name}[{i}]: expected a [key, payload] pair")
+            out.append((_check_item(msg, f, i, pair[0], str, "a string key"),
+                        _check_item(msg, f, i, pair[1], bytes, "a binary payload")))
+        return out
+    if k == "blob_map":
+        if not isinstance(x, dict):
+            raise ProtoError(f"{msg}.{f.name}: expected a map, got {type(x).__name__}")
+        for key, b in x.items():
+            _check_item(msg, f, key, b, bytes, "a binary payload")
+        return dict(x)
+    return x
+
+
+def _list(msg: str, f: Field, x: Any) -> list[Any]:
+    if not isinstance(x, (list, tuple)):
+        raise ProtoError(f"{msg}.{f.name}: expected a list, got {type(x).__name__}")
+    return list(x)
+
+
+def _check_item(msg: str, f: Field, i: int | str, x: Any, typ: type, what: str) -> Any:
+    if not isinstance(x, typ):
+        raise ProtoError(f"{msg}.{f.name}[{i!r}]: expected {what}, got {type(x).__name__}")
     return x
 
 
@@ -154,6 +192,14 @@ def _encode_value(f: Field, x: Any) -> Any:
         return float(x)
     if f.kind == "int":
         return int(x)
+    if f.kind == "strs":
+        return [str(v) for v in x]
+    if f.kind == "blobs":
+        return [bytes(b) for b in x]
+    if f.kind == "keyed_blobs":
+        return [[str(k), bytes(b)] for k, b in x]
+    if f.kind == "blob_map":
+        return {str(k): bytes(b) for k, b in x.items()}
     return x
 
 

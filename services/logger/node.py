@@ -2,14 +2,16 @@
 answers "what did I miss?" for services that were dead or frozen.
 
 The flight recorder is the one process that sees everything, so it also keeps the recent
-past in memory and serves it on `auv/V/log/recent` (`recent_key`):
+past in memory and serves it on `auv/V/log/recent`:
 
-- request (msgpack map, optional fields): `{"v": 1, "keys": [key, ...], "since": t,
-  "last": [key, ...]}` — the recorded payloads on `keys` with vehicle time `t >= since`, in
-  the order they were recorded, and the latest payload recorded on each key of `last`;
-- reply (msgpack map): `{"v": 1, "items": [[key, payload], ...], "last": {key: payload},
-  "complete": bool}` — `complete` is False when the ring has already forgotten part of
-  what was asked (older than its capacity).
+- request `proto.messages.LogRecentRequest` (every field optional, an empty payload too):
+  `{"v": 1, "keys": [key, ...], "since": t, "last": [key, ...]}` — the recorded payloads on
+  `keys` with vehicle time `t >= since`, in the order they were recorded, and the latest
+  payload recorded on each key of `last`;
+- reply `proto.messages.LogRecent`: `{"v": 1, "items": [[key, payload], ...],
+  "last": {key: payload}, "complete": bool}` — `complete` is False when the ring has
+  already forgotten part of what was asked (older than its capacity).
+  `common.queries.query_recent` is the client.
 
 Only payloads that validate as their key's message (DESIGN §3) enter the recent past (the
 MCAP log still records every payload raw): a service catching up from it never replays
@@ -61,10 +63,6 @@ RELOAD_MAX_BYTES = 64 * 1024 * 1024
 #: a sample seq missing this long (wall s) is asked from mapping's snapshot; asked again
 #: at most this often while it is still missing
 SAMPLE_GAP_S = 1.0
-
-
-def recent_key(v: str = keys.DEFAULT_VEHICLE) -> str:
-    return keys.log_recent(v)
 
 
 def vehicle_time_ns(payload: bytes) -> int | None:
@@ -135,7 +133,8 @@ class Recent:
         if ring is not None:
             ring.add(self.n, key, t_ns / 1e9 if t_ns is not None else -math.inf, payload)
 
-    def query(self, want: list[str], since: float, last: list[str]) -> dict[str, Any]:
+    def query(self, req: msg.LogRecentRequest) -> msg.LogRecent:
+        want, since, last = req.keys, req.since, req.last
         rings = {id(self.rings[k]): self.rings[k] for k in want if k in self.rings}
         wanted = set(want)
         items: list[tuple[int, str, bytes]] = []
@@ -144,53 +143,15 @@ class Recent:
             complete = complete and ring.forgot_t < since
             items.extend((i, k, p) for i, k, t, p in ring.items if k in wanted and t >= since)
         items.sort(key=lambda x: x[0])
-        return {"v": 1, "items": [[k, p] for _, k, p in items],
-                "last": {k: self.last[k] for k in last if k in self.last},
-                "complete": bool(complete)}
+        return msg.LogRecent(items=[(k, p) for _, k, p in items],
+                             last={k: self.last[k] for k in last if k in self.last},
+                             complete=bool(complete))
 
 
-def parse_request(payload: bytes | None) -> tuple[list[str], float, list[str]]:
-    """(keys, since, last) of a `log/recent` query payload; ValueError if malformed."""
-    if not payload:
-        return [], -math.inf, []
-    try:
-        m = msgpack.unpackb(payload, raw=False)
-    except Exception as e:
-        raise ValueError(f"log/recent request: not msgpack ({e})") from None
-    if not isinstance(m, dict):
-        raise ValueError("log/recent request: expected a map")
-    v = m.get("v")
-    if isinstance(v, bool) or not isinstance(v, int) or v != 1:
-        raise ValueError(f"log/recent request: schema version {v!r} not supported (this build "
-                         f"reads 1)")
-    want, last = m.get("keys", []), m.get("last", [])
-    since = m.get("since", -math.inf)
-    if not (isinstance(want, list) and all(isinstance(k, str) for k in want)
-            and isinstance(last, list) and all(isinstance(k, str) for k in last)):
-        raise ValueError("log/recent request: keys and last must be lists of strings")
-    if since is None:
-        since = -math.inf
-    if isinstance(since, bool) or not isinstance(since, (int, float)) or math.isnan(since):
-        raise ValueError(f"log/recent request: since must be a number, got {since!r}")
-    return want, float(since), last
-
-
-def query_recent(session: zenoh.Session, vehicle: str, want: list[str], since: float = -math.inf,
-                 last: list[str] | None = None, timeout: float = 2.0) -> dict[str, Any] | None:
-    """Ask the logger (blocking); None when no logger answered."""
-    req = msgpack.packb({"v": 1, "keys": want, "since": since, "last": last or []},
-                        use_bin_type=True)
-    for r in session.get(recent_key(vehicle), payload=req, timeout=timeout):
-        if r.ok is not None:
-            return decode_reply(r.ok.payload.to_bytes())
-    return None
-
-
-def decode_reply(payload: bytes) -> dict[str, Any]:
-    m = msgpack.unpackb(payload, raw=False)
-    if not isinstance(m, dict) or not isinstance(m.get("items"), list):
-        raise ValueError("log/recent reply: malformed")
-    return m
+def parse_request(payload: bytes | None) -> msg.LogRecentRequest:
+    """A `log/recent` query payload (empty: the defaults, which ask for nothing); raises
+    ProtoError (a ValueError) if malformed."""
+    return msg.LogRecentRequest.decode(payload) if payload else msg.LogRecentRequest()
 
 
 class LoggerNode:
@@ -287,7 +248,7 @@ class LoggerNode:
         self._k_watermark = keys.map_watermark(self.vehicle)
         rt.subscribe(keys.all_keys(), self.on_sample)
         self._reload()
-        rt.queryable(recent_key(self.vehicle), self.on_recent)
+        rt.queryable(keys.log_recent(self.vehicle), self.on_recent)
 
     def on_sample(self, key: str, payload: bytes) -> None:
         t_ns = vehicle_time_ns(payload)
@@ -306,19 +267,16 @@ class LoggerNode:
 
     def on_recent(self, q: zenoh.Query) -> None:
         try:
-            want, since, last = parse_request(q.payload.to_bytes() if q.payload else None)
-        except ValueError as e:
+            req = parse_request(q.payload.to_bytes() if q.payload is not None else None)
+        except ProtoError as e:
             n = self.counters["rejected.log_request"] = \
                 self.counters.get("rejected.log_request", 0) + 1
             log.warning("rejected log/recent query (#%d): %s", n, e)
             bus.reply_error(q, str(e))
             return
-        out = self.recent.query(want, since, last)
+        out = self.recent.query(req)
         self.counters["queries"] = self.counters.get("queries", 0) + 1
-        try:
-            q.reply(q.key_expr, msgpack.packb(out, use_bin_type=True))
-        finally:
-            q.drop()
+        bus.reply(q, out)
 
     def tick(self) -> None:
         self.rec.tick(time.monotonic())

@@ -26,9 +26,9 @@ import zenoh
 
 from common import bus
 from common.bus import Runtime
+from common.queries import query_recent
 from proto import keys
 from proto import messages as msg
-from services.logger.node import query_recent
 from services.navigation.core import NavigationCore
 
 log = logging.getLogger("isobath.navigation")
@@ -147,7 +147,7 @@ class NavigationNode:
                             timeout=REPLAY_TIMEOUT_S)
         if head is None:
             return False
-        last = head.get("last", {}).get(keys.soundings(v))
+        last = head.last.get(keys.soundings(v))
         since = -math.inf
         if last is not None:
             s = msg.Soundings.decode(last)
@@ -158,10 +158,10 @@ class NavigationNode:
         if rec is None:
             self._publish_after = -math.inf
             return False
-        if not rec["items"]:
+        if not rec.items:
             self._publish_after = -math.inf
             return True
-        if not rec.get("complete", False):
+        if not rec.complete:
             self._count("replay_incomplete")
             log.error("the logger no longer holds nav/dvl from t=%.2f", since)
         if math.isfinite(since):
@@ -169,7 +169,7 @@ class NavigationNode:
             self._history_from = since + 2 * MAX_WAIT_S
         self._replaying = True
         try:
-            for key, payload in rec["items"]:
+            for key, payload in rec.items:
                 if key == keys.nav(v):
                     self._on_nav(key, payload)
                 elif key == keys.dvl(v):
@@ -177,9 +177,9 @@ class NavigationNode:
         finally:
             self._replaying = False
             self._publish_after = -math.inf
-        self._count("replayed_messages", len(rec["items"]))
+        self._count("replayed_messages", len(rec.items))
         log.info("replayed %d nav/dvl messages from the logger (from t=%.2f); %d batches "
-                 "republished", len(rec["items"]), since,
+                 "republished", len(rec.items), since,
                  self._counters.get("replay_published", 0))
         return True
 

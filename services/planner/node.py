@@ -34,7 +34,6 @@ import os
 import time
 from typing import Any
 
-import msgpack
 import numpy as np
 import zenoh
 
@@ -44,8 +43,7 @@ from common.gp import SampleSet
 from common.records import RecordFile
 from proto import keys
 from proto import messages as msg
-from proto.schema import ProtoError, unpack
-from services.logger.node import decode_reply, recent_key
+from proto.schema import ProtoError
 from services.planner.core import PlanResult, State
 from services.planner.engine import RecedingHorizon, prefix_set
 
@@ -72,33 +70,15 @@ EXIT_RESTART = 75       # EX_TEMPFAIL
 STATE_ENV = "ISOBATH_PLANNER_STATE"
 
 
-def records_key(v: str = keys.DEFAULT_VEHICLE) -> str:
-    return keys.plan_records(v)
-
-
-def query_records(session: zenoh.Session, vehicle: str, timeout: float = 2.0
-                  ) -> dict[str, list[bytes]] | None:
-    """{"epochs", "bounds", "segments": [payload, ...]} from the planner, or None."""
-    for r in session.get(records_key(vehicle), timeout=timeout):
-        if r.ok is not None:
-            m = msgpack.unpackb(r.ok.payload.to_bytes(), raw=False)
-            if isinstance(m, dict):
-                return {k: list(m.get(k, [])) for k in ("epochs", "bounds", "segments")}
-    return None
-
 def records_request_problem(payload: bytes) -> str | None:
-    """Why a `plan/records` query payload is bad, or None (empty, or a map with `v` 1)."""
+    """Why a `plan/records` query payload is bad (not a RecordsRequest), or None (empty is
+    the default request)."""
     if not payload:
         return None
     try:
-        m = unpack(payload, "records_request")
+        msg.RecordsRequest.decode(payload)
     except ProtoError as e:
         return str(e)
-    if not isinstance(m, dict):
-        return f"records_request: payload is not a map but {type(m).__name__}"
-    v = m.get("v")
-    if isinstance(v, bool) or not isinstance(v, int) or v != 1:
-        return f"records_request: schema version {v!r} not supported (this build reads 1)"
     return None
 
 
@@ -232,7 +212,7 @@ class PlannerNode:
         # a query sent before the session has discovered the logger reaches nobody: ask
         # again as soon as its token is visible
         rt.liveliness_subscribe(keys.health("logger", v), self.on_logger_alive)
-        rt.queryable(records_key(v), self.on_records)
+        rt.queryable(keys.plan_records(v), self.on_records)
         self._resync()
         self._reconcile("start")
 
@@ -352,8 +332,8 @@ class PlannerNode:
         return False
 
     def on_records(self, q: zenoh.Query) -> None:
-        """The records so far. The query takes no parameters: an optional payload must be a
-        msgpack map with `v` 1 (anything else gets an error reply)."""
+        """The records so far (a Records reply). The query takes no parameters: an optional
+        payload must be a RecordsRequest, `{"v": 1}` (anything else gets an error reply)."""
         why = records_request_problem(q.payload.to_bytes() if q.payload is not None else b"")
         if why is not None:
             self._count("rejected.records_request")
@@ -361,13 +341,10 @@ class PlannerNode:
                         self._counters["rejected.records_request"], why)
             bus.reply_error(q, why)
             return
-        out = {"v": 1, "epochs": [self._epoch_payloads[sq] for sq in sorted(self._epoch_payloads)],
-               "bounds": list(self._bound_payloads),
-               "segments": [self.segments[sq].encode() for sq in sorted(self.segments)]}
-        try:
-            q.reply(q.key_expr, msgpack.packb(out, use_bin_type=True))
-        finally:
-            q.drop()
+        bus.reply(q, msg.Records(
+            epochs=[self._epoch_payloads[sq] for sq in sorted(self._epoch_payloads)],
+            bounds=list(self._bound_payloads),
+            segments=[self.segments[sq].encode() for sq in sorted(self.segments)]))
 
     # -- reconcile --------------------------------------------------------------------------
     def _done(self) -> bool:
@@ -384,27 +361,27 @@ class PlannerNode:
         self._count("reconciles")
         v = self.vehicle
         since = max(self.arrivals.values()) if self.arrivals else -math.inf
-        req = msgpack.packb({"v": 1, "keys": [keys.vehicle_event(v)], "since": since,
-                             "last": [keys.map_watermark(v)]}, use_bin_type=True)
+        req = msg.LogRecentRequest(keys=[keys.vehicle_event(v)], since=since,
+                                   last=[keys.map_watermark(v)]).encode()
         log.debug("reconcile (%s): events since %.2f", why, since)
 
         def on_reply(r: zenoh.Reply) -> None:
             if r.ok is not None:
                 self.rt.call_soon(self._on_reconcile, r.ok.payload.to_bytes())
         try:
-            self.rt.session.get(recent_key(v), on_reply, payload=req, timeout=RECONCILE_S)
+            self.rt.session.get(keys.log_recent(v), on_reply, payload=req, timeout=RECONCILE_S)
         except Exception as e:
             log.warning("reconcile query failed: %s", e)
 
     def _on_reconcile(self, payload: bytes) -> None:
         try:
-            rep = decode_reply(payload)
-        except Exception as e:
+            rep = msg.LogRecent.decode(payload)
+        except ProtoError as e:
             self._count("rejected.log_reply")
             log.warning("bad log/recent reply: %s", e)
             return
         n = 0
-        for key, p in rep["items"]:
+        for key, p in rep.items:
             e = self.rt.decode(msg.VehicleEvent, p, key)
             if e is not None and self._apply_event(e):
                 n += 1
@@ -412,7 +389,7 @@ class PlannerNode:
             self._count("events_recovered", n)
             self._last_activity = time.monotonic()
             log.warning("recovered %d vehicle events from the logger", n)
-        wm = rep.get("last", {}).get(keys.map_watermark(self.vehicle))
+        wm = rep.last.get(keys.map_watermark(self.vehicle))
         if wm is not None:
             self.on_watermark(keys.map_watermark(self.vehicle), wm)
         if self._wanted_seq > self.last_seq or n:

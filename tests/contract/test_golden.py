@@ -23,6 +23,8 @@ BUS = {
     "bus.snapshot": m.Snapshot, "bus.grid": m.Grid, "bus.isobath": m.Isobath,
     "bus.segment": m.Segment, "bus.epoch": m.Epoch, "bus.bound": m.Bound,
     "bus.vehicle_event": m.VehicleEvent, "bus.heartbeat": m.Heartbeat,
+    "bus.log_recent_request": m.LogRecentRequest, "bus.log_recent": m.LogRecent,
+    "bus.records_request": m.RecordsRequest, "bus.records": m.Records,
 }
 
 
@@ -112,3 +114,67 @@ def test_array_shape_and_size_are_checked():
                         use_bin_type=True)
     with pytest.raises(ProtoError, match="dtype"):
         m.PredictRequest.decode(odd)
+
+
+def test_log_recent_vectors_read_with_plain_msgpack():
+    req = msgpack.unpackb(_file("bus.log_recent_request"), raw=False)
+    assert req == {"v": 1, "keys": ["auv/690/nav", "auv/690/dvl"], "since": 12.0,
+                   "last": ["auv/690/soundings"]}
+    rep = msgpack.unpackb(_file("bus.log_recent"), raw=False)
+    assert set(rep) == {"v", "items", "last", "complete"} and rep["complete"] is True
+    assert [k for k, _ in rep["items"]] == ["auv/690/nav", "auv/690/dvl"]
+    assert m.Nav.decode(rep["items"][0][1]).t == 12.3
+    assert m.Soundings.decode(rep["last"]["auv/690/soundings"]).ping == 123
+    ours = m.LogRecent.decode(_file("bus.log_recent"))
+    assert ours.items == [(k, p) for k, p in rep["items"]] and ours.last == rep["last"]
+
+
+def test_records_vectors_read_with_plain_msgpack():
+    assert msgpack.unpackb(_file("bus.records_request"), raw=False) == {"v": 1}
+    rep = msgpack.unpackb(_file("bus.records"), raw=False)
+    assert set(rep) == {"v", "epochs", "bounds", "segments"}
+    assert [m.Epoch.decode(p).step for p in rep["epochs"]] == [6]
+    assert [m.Bound.decode(p).step for p in rep["bounds"]] == [6]
+    assert [m.Segment.decode(p).seq for p in rep["segments"]] == [7]
+    ours = m.Records.decode(_file("bus.records"))
+    assert (ours.epochs, ours.bounds, ours.segments) == (rep["epochs"], rep["bounds"],
+                                                         rep["segments"])
+
+
+@pytest.mark.parametrize("raw, want", [
+    # what the untyped client of services/logger/node.py sent (every key, since -inf)
+    ({"v": 1, "keys": ["auv/690/nav"], "since": float("-inf"), "last": []},
+     (["auv/690/nav"], float("-inf"), [])),
+    ({"v": 1, "since": None}, ((), float("-inf"), ())),
+    ({"v": 1, "since": 3}, ((), 3.0, ())),
+    ({"v": 1, "last": ["auv/690/soundings"], "x": 1}, ((), float("-inf"),
+                                                       ["auv/690/soundings"])),
+])
+def test_log_recent_request_reads_what_older_clients_send(raw, want):
+    r = m.LogRecentRequest.decode(msgpack.packb(raw))
+    assert (r.keys, r.since, r.last) == want
+
+
+@pytest.mark.parametrize("cls, raw, needle", [
+    (m.LogRecentRequest, {"keys": []}, "schema version"),
+    (m.LogRecentRequest, {"v": 1, "since": float("nan")}, r"log_recent_request\.since"),
+    (m.LogRecentRequest, {"v": 1, "since": "x"}, r"log_recent_request\.since"),
+    (m.LogRecentRequest, {"v": 1, "keys": "auv/690/nav"}, r"log_recent_request\.keys"),
+    (m.LogRecentRequest, {"v": 1, "last": [1, 2]}, r"log_recent_request\.last\[0\]"),
+    (m.LogRecent, {"v": 1, "items": [["k", "text"]], "last": {}, "complete": True},
+     r"log_recent\.items\[0\]"),
+    (m.LogRecent, {"v": 1, "items": [["k"]], "last": {}, "complete": True},
+     r"log_recent\.items\[0\]: expected a \[key, payload\] pair"),
+    (m.LogRecent, {"v": 1, "items": [], "last": {"k": 1}, "complete": True},
+     r"log_recent\.last\['k'\]"),
+    (m.LogRecent, {"v": 1, "items": [], "last": [], "complete": True}, r"log_recent\.last"),
+    (m.LogRecent, {"v": 1, "items": [], "last": {}}, "'complete'"),
+    (m.RecordsRequest, {"x": 1}, "schema version"),
+    (m.RecordsRequest, {"v": 9}, "version 9 not supported"),
+    (m.Records, {"v": 1, "epochs": [], "bounds": []}, "'segments'"),
+    (m.Records, {"v": 1, "epochs": [1], "bounds": [], "segments": []}, r"records\.epochs\[0\]"),
+    (m.Records, {"v": 1, "epochs": b"", "bounds": [], "segments": []}, r"records\.epochs"),
+])
+def test_query_messages_reject_with_field_named_errors(cls, raw, needle):
+    with pytest.raises(ProtoError, match=needle):
+        cls.decode(msgpack.packb(raw, use_bin_type=True))

@@ -266,7 +266,7 @@ def test_secure_mode_is_all_or_nothing(pki, monkeypatch):
 
 # -- who can publish a segment -----------------------------------------------------------
 def test_only_the_planner_identity_can_publish_a_segment(pki, tmp_path):
-    from services.logger.node import query_recent
+    from common.queries import query_recent
     good, bad = pki["good"], pki["impostor"]
     router_port, obs_port, gw_port = procs.free_port(), procs.free_port(), procs.free_port()
     router_tcp = f"tcp/127.0.0.1:{router_port}"
@@ -307,7 +307,7 @@ def test_only_the_planner_identity_can_publish_a_segment(pki, tmp_path):
             def logged(key: str) -> list[bytes]:
                 rec = query_recent(obs, V, [key], timeout=5.0)
                 assert rec is not None, "the logger did not answer"
-                return [p for k, p in rec["items"] if k == key]
+                return [p for k, p in rec.items if k == key]
 
             # 1. no certificate of the mission's CA: cannot connect, so cannot publish
             no_cert = [

@@ -172,8 +172,24 @@ def test_logger_keeps_only_valid_payloads_for_catch_up():
 def test_log_recent_request_needs_version_1(payload):
     with pytest.raises(ValueError, match="schema version"):
         parse_request(payload)
-    assert parse_request(pack({"v": 1, "since": 3})) == ([], 3.0, [])
-    assert parse_request(b"")[0] == []
+    r = parse_request(pack({"v": 1, "since": 3}))
+    assert isinstance(r, m.LogRecentRequest) and (r.keys, r.since, r.last) == ((), 3.0, ())
+    assert parse_request(b"").keys == () and parse_request(None).since == -np.inf
+
+
+def test_logger_recent_answers_a_typed_query():
+    r = Recent("690")
+    nav, dvl = EX["bus.nav"].encode(), EX["bus.dvl"].encode()
+    r.add("auv/690/nav", nav, 12_300_000_000)
+    r.add("auv/690/dvl", dvl, 12_300_000_000)
+    r.add("auv/690/soundings", EX["bus.soundings"].encode(), 12_300_000_000)
+    rep = r.query(m.LogRecentRequest(keys=["auv/690/nav", "auv/690/dvl"], since=12.0,
+                                     last=["auv/690/soundings", "auv/690/plan/bound"]))
+    assert rep.items == [("auv/690/nav", nav), ("auv/690/dvl", dvl)] and rep.complete
+    assert list(rep.last) == ["auv/690/soundings"]
+    assert m.LogRecent.decode(rep.encode()).items == rep.items     # the wire round-trips
+    assert r.query(m.LogRecentRequest(keys=["auv/690/nav"], since=13.0)).items == []
+    assert not r.query(m.LogRecentRequest(keys=["auv/690/soundings"])).complete   # no ring
 
 
 @pytest.mark.parametrize("payload,ok", [(b"", True), (pack({"v": 1}), True),
