@@ -5,7 +5,9 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib
+import inspect
 import sys
 import time
 
@@ -18,16 +20,18 @@ BENCHES = {
 
 
 def main(argv: list[str]) -> int:
-    names = argv or list(BENCHES)
-    unknown = [n for n in names if n not in BENCHES]
-    if unknown:
-        raise KeyError(f"unknown benchmark {unknown}; choose from {sorted(BENCHES)}")
+    p = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("names", nargs="*", metavar="NAME",
+                   help=f"benchmarks to run (default all: {' '.join(BENCHES)})")
+    names = p.parse_args(argv).names or list(BENCHES)
+    if unknown := [n for n in names if n not in BENCHES]:
+        p.error(f"unknown benchmark {' '.join(unknown)}; choose from {' '.join(BENCHES)}")
     failed = []
     for n in names:
         print(f"\n=== bench {n} ===", flush=True)
         t0 = time.perf_counter()
         mod = importlib.import_module(BENCHES[n])
-        import inspect
         fn = mod.main
         saved, sys.argv = sys.argv, [BENCHES[n]]   # benches parse their own (empty) argv
         try:
