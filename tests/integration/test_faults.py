@@ -571,6 +571,11 @@ def test_fault_mid_mission(runs, fault):
 
     recovered = sum(int(n) for n in re.findall(r"(\d+) planner records missed", err))
     log = read_bus_log(out)
+    # the log holds every retained sample too (the logger records what it missed from
+    # mapping's snapshot): a report from the log alone equals the mapping service's set
+    logged = sorted({m["seq"] for _, m in log[f"{V}/map/samples"]})
+    assert logged == list(range(1, sb["samples"] + 1)), \
+        f"samples missing from the log: {sorted(set(range(1, sb['samples'] + 1)) - set(logged))}"
     seg = check_segments(log, complete_log=service != "logger")
     hold = check_hold(log)
     link_parts = check_link_fault(log, how, proxy, at_t) if link else []
@@ -620,7 +625,10 @@ def test_fault_mid_mission(runs, fault):
                                      "history_incomplete"]),
              per_pid("navigation", nav, ["replayed_messages", "replay_published",
                                          "nav_duplicates", "dvl_duplicates",
-                                         "replay_incomplete"])]
+                                         "replay_incomplete"]),
+             per_pid("logger", counters_by_pid(log, "logger"), ["samples_recovered",
+                                                                "reloaded"]),
+             f"all {sb['samples']} samples in the log"]
     RESULTS.append({"fault": fault, "how": injected,
                     "measured": "; ".join(x for x in parts if x and x.strip() not in
                                           ("sim", "gateway"))})
