@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import queue
 import signal
+import socket
 import time
 from pathlib import Path
 
@@ -15,6 +16,17 @@ from common import config as mcfg
 from isobath import procs
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def loopback_listener(backlog: int = 8, timeout: float = 0.1) -> socket.socket:
+    """A TCP socket listening on 127.0.0.1 on a free port (`.getsockname()[1]`), with an
+    accept timeout so an accept loop can notice it is stopping."""
+    ls = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    ls.bind(("127.0.0.1", 0))
+    ls.listen(backlog)
+    ls.settimeout(timeout)
+    return ls
 
 
 class Stack:

@@ -50,7 +50,7 @@ from proto import messages as msg
 from proto.schema import MAX_PAYLOAD, ProtoError
 from services.mapping.node import MAX_PREDICT_POINTS, make_core
 
-from .conftest import Stack
+from .conftest import Stack, loopback_listener
 
 pytestmark = pytest.mark.integration
 
@@ -504,11 +504,7 @@ class FakeVehicle:
 
     def __init__(self, vehicle: str, t: float, pos: tuple[float, float]) -> None:
         self.vehicle, self.t, self.pos = vehicle, t, pos
-        self.ls = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.ls.bind(("127.0.0.1", 0))
-        self.ls.listen(2)
-        self.ls.settimeout(0.2)
+        self.ls = loopback_listener(2, 0.2)
         self.port = self.ls.getsockname()[1]
         self.boot = 4242
         self.lseq = 0

@@ -47,7 +47,7 @@ from isobath import procs
 from proto import frames as fr
 from services.logger.core.recorder import read_log
 
-from .conftest import REPO
+from .conftest import REPO, loopback_listener
 
 STEPS = 8
 SEED = 4
@@ -102,11 +102,7 @@ class LinkProxy:
     def __init__(self, upstream: int, action: str, at_t: float, pause_s: float = 0.0) -> None:
         assert action in ("pause", "reset")
         self.upstream, self.action, self.at_t, self.pause_s = upstream, action, at_t, pause_s
-        self.ls = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.ls.bind(("127.0.0.1", 0))
-        self.ls.listen(8)
-        self.ls.settimeout(0.1)
+        self.ls = loopback_listener(8, 0.1)
         self.port = self.ls.getsockname()[1]
         self.lock = threading.Lock()
         self.socks: list[socket.socket] = []

@@ -21,6 +21,8 @@ from isobath import procs
 from proto import keys
 from proto import messages as msg
 
+from .conftest import loopback_listener
+
 STEPS = 5
 PAUSE_S = 10.0
 
@@ -32,11 +34,7 @@ class PausableProxy:
 
     def __init__(self, upstream: int) -> None:
         self.upstream = upstream
-        self.ls = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.ls.bind(("127.0.0.1", 0))
-        self.ls.listen(8)
-        self.ls.settimeout(0.1)
+        self.ls = loopback_listener(8, 0.1)
         self.port = self.ls.getsockname()[1]
         self.paused = threading.Event()
         self.stopping = threading.Event()
