@@ -47,6 +47,12 @@ WATCHDOG_DEFAULT_S = 60.0
 EXIT_HUNG = 70
 
 
+def log_nth(n: int) -> bool:
+    """Whether to log the n-th occurrence of a counted rejection: the first 20, then every
+    1000th (a flood of bad input must not flood the log too)."""
+    return n <= 20 or n % 1000 == 0
+
+
 def add_common_args(p: argparse.ArgumentParser, *, config_required: bool = True) -> None:
     """The one flag set every isobath process shares (zenoh's examples' set, plus the
     mission file). Environment defaults (ISOBATH_*) serve docker compose."""
@@ -219,7 +225,7 @@ class Runtime:
                 self.counters[f"rejected_unexpected.{cls.NAME}"] += 1
             self.counters[f"rejected.{cls.NAME}"] += 1
             n = self.counters[f"rejected.{cls.NAME}"]
-            if n <= 20 or n % 1000 == 0:
+            if log_nth(n):
                 log.warning("rejected %s on %s (#%d): %s", cls.NAME, key, n, e)
             return None
 

@@ -9,7 +9,6 @@ afterwards from the log: `isobath report DATA_DIR --config MISSION.toml`.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import time
@@ -31,12 +30,7 @@ def session_config(connect: list[str], zenoh_config: str | None,
     if identity:
         from common import security
         return security.client_config(connect, identity, pki or security.DEFAULT_PKI)
-    conf = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
-    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
+    return procs.client_config(connect, zenoh_config)
 
 
 def run(args: Any) -> int:

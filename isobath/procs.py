@@ -6,6 +6,7 @@ signal reaches only it; readiness is its liveliness token, never a sleep.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -32,11 +33,13 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def client_config(router: str) -> zenoh.Config:
-    """A peer session linked to the router, multicast scouting off."""
-    conf = zenoh.Config()
+def client_config(router: str | list[str], zenoh_config: str | None = None) -> zenoh.Config:
+    """A peer session linked to the router (one endpoint or several), multicast scouting
+    off; `zenoh_config` is a zenoh JSON5 file applied first."""
+    conf = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()
     conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("connect/endpoints", f'["{router}"]')
+    conf.insert_json5("connect/endpoints",
+                      json.dumps([router] if isinstance(router, str) else list(router)))
     conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
     return conf

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from common.area import Area
-from common.bus import Runtime
+from common.bus import Runtime, log_nth
 from proto import frames as fr
 from proto import keys
 from proto import messages as msg
@@ -195,7 +195,7 @@ class GatewayNode:
     def _bad_frame(self, err: Exception) -> None:
         self._count("frames_rejected")
         n = self._counters["frames_rejected"]
-        if n <= 20 or n % 1000 == 0:
+        if log_nth(n):
             log.warning("bad frame from vehicle (#%d): %s", n, err)
 
     def _on_frame(self, item: Any) -> None:
@@ -289,7 +289,7 @@ class GatewayNode:
         k = f"rejected.{what}.{code}"
         self._count(k)
         n = self._counters[k]
-        if n <= 20 or n % 1000 == 0:
+        if log_nth(n):
             log.error("refused planner %s (#%d): %s", what, n, text)
 
     def on_segment(self, key: str, payload: bytes) -> None:
@@ -305,7 +305,7 @@ class GatewayNode:
         outcome, ls = self.book.take(seg)
         if outcome == "duplicate":
             n = self.book.counters.get("segment_not_increasing", 0)
-            if n <= 20 or n % 1000 == 0:
+            if log_nth(n):
                 log.info("planner segment %d not above the last taken (%d): a re-send or "
                          "duplicate, not sent again (#%d)", seg.seq, self.book.last_taken, n)
             if ls is not None and ls.acked:

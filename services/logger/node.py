@@ -262,7 +262,7 @@ class LoggerNode:
             return
         c = f"recent_rejected.{self.recent.classes[key].NAME}"
         n = self.counters[c] = self.counters.get(c, 0) + 1
-        if n <= 20 or n % 1000 == 0:
+        if bus.log_nth(n):
             log.warning("recorded, but not kept for catch-up (#%d on %s): %s", n, key, why)
 
     def on_recent(self, q: zenoh.Query) -> None:

@@ -146,7 +146,7 @@ class MappingNode:
         if self.last_ping is not None and (s.ping <= self.last_ping or s.t <= self.last_batch_t):
             self.rt.counters["batches_duplicate"] += 1
             n = self.rt.counters["batches_duplicate"]
-            if n <= 20 or n % 1000 == 0:
+            if bus.log_nth(n):
                 log.warning("dropped soundings batch ping %d t=%.3f (#%d): not after the last "
                             "processed (ping %d t=%.3f): a duplicate, or time going backwards",
                             s.ping, s.t, n, self.last_ping, self.last_batch_t)
@@ -176,7 +176,7 @@ class MappingNode:
         bad = c["rejected_nonfinite"] + c["rejected_depth"] + c["rejected_outside"] - bad0
         if bad:
             self._rejected_batches += 1
-            if self._rejected_batches <= 20 or self._rejected_batches % 1000 == 0:
+            if bus.log_nth(self._rejected_batches):
                 log.warning("soundings batch ping %d t=%.3f: %d of %d soundings rejected "
                             "(non-finite, depth outside (0, %g] m, or outside the area; "
                             "totals %d/%d/%d)", s.ping, s.t, bad, len(s.depths), MAX_DEPTH,
@@ -197,7 +197,7 @@ class MappingNode:
         """Count, log and answer a bad query with an error reply (never a silent drop)."""
         self.rt.counters[f"rejected.{name}"] += 1
         n = self.rt.counters[f"rejected.{name}"]
-        if n <= 20 or n % 1000 == 0:
+        if bus.log_nth(n):
             log.warning("rejected %s (#%d): %s", name, n, err)
         bus.reply_error(q, str(err))
 

@@ -80,7 +80,7 @@ class NavigationNode:
         """Count a dropped input and log it (the first 20, then every 1000th)."""
         self._count(k)
         n = self._counters[k]
-        if n <= 20 or n % 1000 == 0:
+        if bus.log_nth(n):
             log.warning("dropped %s (%s #%d)", what, k, n)
 
     @property

@@ -224,7 +224,7 @@ class PlannerNode:
         if s.seq <= self.last_seq:
             self._count("sample_duplicates")
             n = self._counters["sample_duplicates"]
-            if n <= 20 or n % 1000 == 0:
+            if bus.log_nth(n):
                 log.warning("dropped sample seq %d: the replica already holds it (last seq %d; "
                             "#%d)", s.seq, self.last_seq, n)
             return

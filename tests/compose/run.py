@@ -28,7 +28,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -39,6 +38,9 @@ from typing import Any
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+from isobath.procs import free_port  # noqa: E402
+
 IMAGE = "isobath:compose-test"
 DEFAULT_BASE = "isobath-base:bookworm"
 FAULT_EPOCH = 3
@@ -52,12 +54,6 @@ def sh(cmd: list[str], *, check: bool = True, capture: bool = True, env: dict | 
     if check and r.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} exited {r.returncode}:\n{(r.stdout or '')[-3000:]}")
     return r
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def compose_tools() -> list[list[str]]:
@@ -235,7 +231,6 @@ def health_stall(d: Deployment, results: list[tuple[str, str]], info: dict[str, 
 
 def write_mission(folder: Path, steps: int, seed: int) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    sys.path.insert(0, str(REPO))
     from common import config as mcfg
     cfg = mcfg.load(REPO / "configs" / "claytor.toml",
                     {"mission": {"steps": steps}, "planner": {"seed": seed},

@@ -25,7 +25,6 @@ holds exactly the samples of the batches it had to process. `pytest -s` prints t
 from __future__ import annotations
 
 import collections
-import copy
 import json
 import socket
 import struct
@@ -45,11 +44,12 @@ from common import config as mcfg
 from common.area import Area
 from isobath import procs
 from proto import frames as fr
-from proto import golden, keys
+from proto import keys
 from proto import messages as msg
 from proto.schema import MAX_PAYLOAD, ProtoError
 from services.mapping.node import MAX_PREDICT_POINTS, make_core
 
+from ..payloads import EX, arr, golden_map, pack
 from .conftest import Stack, loopback_listener
 
 pytestmark = pytest.mark.integration
@@ -75,23 +75,10 @@ VEHICLE_T = 100.0         # gateway: the fake vehicle's clock
 SEG_START, SEG_END = (50.0, 0.0), (80.0, 0.0)    # inside the default area
 VALID_SEQ = 11            # the gateway's valid planner segment after the sweep
 
-EX = golden.examples()
 NOT_MSGPACK = b"\xc1" + np.random.default_rng(7).bytes(63)   # 0xc1 is never msgpack
 
 
-def pack(o: object) -> bytes:
-    return msgpack.packb(o, use_bin_type=True)
-
-
-def arr(a: object, dtype: str = "<f8") -> dict:
-    x = np.ascontiguousarray(a, dtype=dtype)
-    return {"dtype": x.dtype.str, "shape": list(x.shape), "data": x.tobytes()}
-
-
-def base(name: str, **kw: object) -> dict:
-    m = copy.deepcopy(EX[f"bus.{name}"].to_map())
-    m.update(kw)
-    return m
+base = golden_map
 
 
 def drop(m: dict, f: str) -> dict:

@@ -5,15 +5,11 @@ query and catch-up checks."""
 
 from __future__ import annotations
 
-import copy
-
-import msgpack
 import numpy as np
 import pytest
 
 from common import config as mcfg
 from common.area import Area
-from proto import golden
 from proto import messages as m
 from proto.arrays import ArrayError, decode_array
 from proto.schema import INT_MAX, ProtoError
@@ -22,23 +18,11 @@ from services.logger.node import Recent, parse_request
 from services.planner.node import records_request_problem
 
 from ..integration.conftest import REPO
-
-EX = golden.examples()
-
-
-def pack(o: object) -> bytes:
-    return msgpack.packb(o, use_bin_type=True)
-
-
-def arr(a: object, dtype: str = "<f8") -> dict:
-    x = np.ascontiguousarray(a, dtype=dtype)
-    return {"dtype": x.dtype.str, "shape": list(x.shape), "data": x.tobytes()}
+from ..payloads import EX, arr, golden_map, pack
 
 
 def with_(name: str, **kw: object) -> bytes:
-    d = copy.deepcopy(EX[f"bus.{name}"].to_map())
-    d.update(kw)
-    return pack(d)
+    return pack(golden_map(name, **kw))
 
 
 def test_golden_examples_still_validate():
