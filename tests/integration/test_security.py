@@ -34,8 +34,8 @@ REPO = Path(__file__).resolve().parents[2]
 FIELD = REPO / "configs" / "zenoh" / "field.json5"
 V = keys.DEFAULT_VEHICLE
 
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None,
-                                reason="openssl makes the test PKI")
+# openssl makes the test PKI: a dependency of these tests, not a reason to skip them
+assert shutil.which("openssl"), "openssl is needed (Debian: apt-get install openssl)"
 
 # A small zenoh process driven over stdin/stdout: opens a session from a JSON config,
 # subscribes, holds a token, then obeys `links`, `put KEY HEX`, `quit`.

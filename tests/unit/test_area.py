@@ -147,8 +147,7 @@ def _random_segments(area: Area, n: int, seed: int) -> list[tuple[float, float, 
 def test_compiled_segment_check_equals_reference(poly: list) -> None:
     from services.planner.core import fastgeom
 
-    if not fastgeom.AVAILABLE:
-        pytest.skip("numba not available")
+    assert fastgeom.AVAILABLE, "numba is a dependency (pyproject.toml)"
     area = Area(poly)
     arr = fastgeom.area_arrays(area)
     for ax, ay, bx, by in _random_segments(area, 600, seed=len(poly)):

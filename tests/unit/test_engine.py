@@ -4,6 +4,7 @@ horizon loop with the real GP objective (DESIGN §4.4–4.5)."""
 
 from __future__ import annotations
 
+import functools
 import math
 from pathlib import Path
 
@@ -27,7 +28,11 @@ PRIOR = PriorLine(line=((-400.0, -300.0), (500.0, 400.0)), depth_max=25.0, width
 AREA = Area([[0.0, 0.0], [0.0, 400.0], [300.0, 400.0], [300.0, 0.0]])
 ACTIONS = [math.radians(a) for a in (-90, -45, -15, 0, 15, 45, 90)]
 
-needs_numba = pytest.mark.skipif(not fastobjective.AVAILABLE, reason="numba not available")
+def needs_numba(fn):  # numba is a dependency (pyproject.toml): a missing one fails
+    def run(*a, **kw):
+        assert fastobjective.AVAILABLE, "numba is not importable"
+        return fn(*a, **kw)
+    return functools.wraps(fn)(run)
 
 
 def _depth(p: np.ndarray) -> np.ndarray:

@@ -249,8 +249,7 @@ def _mixed_states(area: Area, count: int, seed: int) -> list[State]:
 def test_compiled_lawnmower_equals_reference(name: str, poly: list) -> None:
     from services.planner.core import fastgeom
 
-    if not fastgeom.AVAILABLE:
-        pytest.skip("numba not available")
+    assert fastgeom.AVAILABLE, "numba is a dependency (pyproject.toml)"
     area = Area(poly)
     rng = np.random.default_rng(zlib.crc32(name.encode()))
     for s in _mixed_states(area, 120, seed=zlib.crc32(name.encode()) + 1):
@@ -270,8 +269,7 @@ def test_compiled_moves_equal_feasible_actions() -> None:
     from services.planner.core import fastgeom
     from services.planner.core.planners import PlannerConfig, _Geometry
 
-    if not fastgeom.AVAILABLE:
-        pytest.skip("numba not available")
+    assert fastgeom.AVAILABLE, "numba is a dependency (pyproject.toml)"
     for name, poly in list(CONVEX.items()) + list(NON_CONVEX.items()):
         area = Area(poly)
         geom = _Geometry(area, PlannerConfig())

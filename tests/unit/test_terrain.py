@@ -281,8 +281,7 @@ def test_claytor_mission_geometry(lake: Terrain) -> None:
 
 def test_default_terrain_file_matches_generator(lake: Terrain) -> None:
     path = REPO / "configs" / "claytor_terrain.npz"
-    if not path.exists():
-        pytest.skip("configs/claytor_terrain.npz not generated")
+    assert path.exists(), "configs/claytor_terrain.npz is committed: make terrain"
     f = Terrain.load(path)
     np.testing.assert_array_equal(f.depth, lake.depth)
     np.testing.assert_array_equal(f.north, lake.north)
