@@ -51,6 +51,11 @@ def examples() -> dict[str, Message]:
     return {
         "bus.nav": m.Nav(**nav),
         "bus.dvl": m.Dvl(**dvl),
+        # a single-beam sounder ([sensor] kind "single-beam"): one range, its axis tilted 5°
+        # towards the bow
+        "bus.dvl_single_beam": m.Dvl(t=12.3, ping=123, ranges=np.array([17.25]),
+                                     valid=np.array([1], np.uint8), janus_deg=5.0,
+                                     azimuths_deg=(0.0,)),
         "bus.soundings": snd,
         "bus.history_request": m.HistoryRequest(after=12.0),
         "bus.history": m.History(batches=[snd.encode()], complete=True),

@@ -45,18 +45,26 @@ class Nav(Message):
 
 
 class Dvl(Message):
-    """auv/V/dvl — DVL ping number `ping`: `ranges` (4,) slant ranges (m, NaN where invalid),
-    `valid` (4,) 0/1, the beams' tilt from the vertical axis `janus_deg` and their azimuths
-    from the bow, clockwise, `azimuths_deg`."""
+    """auv/V/dvl — DVL ping number `ping`: `ranges` (nb,) slant ranges (m, NaN where invalid),
+    `valid` (nb,) 0/1, the beams' tilt from the vertical axis `janus_deg` and their azimuths
+    from the bow, clockwise, `azimuths_deg` (nb,): nb = 4 for a 4-beam DVL, 1 for a
+    single-beam sounder (its axis tilted `janus_deg` towards its azimuth; 0: straight down),
+    1 ≤ nb ≤ MAX_BEAMS."""
 
     NAME = "dvl"
     FIELDS = (
         _f("t", "float", **_T), _f("ping", "int", lo=0),
-        _f("ranges", "array", ndim=1, length=4, dtype="<f8", allow_nan=True),
-        _f("valid", "array", ndim=1, length=4, dtype="|u1"),
+        _f("ranges", "array", ndim=1, dtype="<f8", allow_nan=True),
+        _f("valid", "array", ndim=1, dtype="|u1"),
         _f("janus_deg", "float", lo=0.0, hi=89.0),
-        _f("azimuths_deg", "floats", length=4, lo=-MAX_AZIMUTH_DEG, hi=MAX_AZIMUTH_DEG),
+        _f("azimuths_deg", "floats", lo=-MAX_AZIMUTH_DEG, hi=MAX_AZIMUTH_DEG),
     )
+
+    def validate(self) -> None:
+        n = (self.ranges.shape[0], self.valid.shape[0], len(self.azimuths_deg))
+        if len(set(n)) != 1 or not 1 <= n[0] <= MAX_BEAMS:
+            raise ProtoError(f"dvl: ranges, valid and azimuths_deg must have the same length "
+                             f"(1 to {MAX_BEAMS} beams), got {n}")
 
 
 class Soundings(Message):

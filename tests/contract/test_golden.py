@@ -27,7 +27,7 @@ BUS = {
     "bus.records_request": m.RecordsRequest, "bus.records": m.Records,
     "bus.bound_condition": m.Bound, "bus.map_model": m.MapModel,
     "bus.bound_announced": m.Bound, "bus.epoch_fallback": m.Epoch,
-    "bus.snapshot_models": m.Snapshot,
+    "bus.snapshot_models": m.Snapshot, "bus.dvl_single_beam": m.Dvl,
 }
 
 

@@ -112,8 +112,8 @@ def test_the_schema_is_no_stricter_than_the_decoder_on_nan_and_arrays() -> None:
     assert valid(m.Nav, {**wire, "north": math.nan}) and not decodes(m.Nav, {**wire,
                                                                            "north": math.nan})
     d = msgpack.unpackb(EX["bus.dvl"].encode(), raw=False)
-    assert not valid(m.Dvl, {**d, "ranges": {**d["ranges"], "shape": [5]}})
-    assert not decodes(m.Dvl, {**d, "ranges": {**d["ranges"], "shape": [5]}})
+    assert not valid(m.Dvl, {**d, "ranges": {**d["ranges"], "shape": [4, 1]}})
+    assert not decodes(m.Dvl, {**d, "ranges": {**d["ranges"], "shape": [4, 1]}})
     g = msgpack.unpackb(EX["bus.soundings"].encode(), raw=False)
     assert not valid(m.Soundings, {**g, "points": {**g["points"], "shape": [2, 3]}})
 
