@@ -10,12 +10,14 @@ CLOCK   ?= lockstep
 OUT     ?=
 
 .PHONY: setup mission test unit contract integration bench lint terrain clean help \
-	docker-setup base-image image compose-test
+	docker-setup base-image image compose-test soak hog
 
 help:
 	@echo "make mission   set up and run a simulated mission (PLANNER=$(PLANNER) STEPS=$(STEPS) SEED=$(SEED) CLOCK=$(CLOCK))"
 	@echo "make test      set up and run every test (unit, contract, integration)"
 	@echo "make bench     run the benchmarks and print their figures"
+	@echo "make soak      the chaos soak: a 1,000-step x50 mission with random faults (SOAK_ARGS=...)"
+	@echo "make hog       keep HOG=2 CPU cores busy (to run the tests on a loaded machine)"
 	@echo "make lint      ruff"
 	@echo "make compose-test  build the image and run a mission (and a fault) under docker compose"
 	@echo "make image     build the docker image (BASE_IMAGE=... or built from Debian's packages)"
@@ -55,8 +57,18 @@ integration: $(STAMP) $(CHROMIUM)
 bench: $(STAMP)
 	$(VPY) -m bench
 
+# the chaos soak (bench/bench_soak.py; python -m bench.bench_soak --help for SOAK_ARGS)
+SOAK_ARGS ?=
+soak: $(STAMP)
+	$(VPY) -m bench.bench_soak $(SOAK_ARGS)
+
+# a CPU hog beside the tests: make hog HOG=2 (Ctrl-C stops it; tools/hog.py)
+HOG ?= 2
+hog:
+	$(PY) -m tools.hog $(HOG)
+
 lint: $(STAMP)
-	$(VENV)/bin/ruff check proto domain common services sim isobath tests bench
+	$(VENV)/bin/ruff check proto domain common services sim isobath tests bench tools
 
 # --- docker (docs/design.md §5): the base image is built from Debian's packages when no registry is
 # reachable; pass BASE_IMAGE=python:3.11-slim-bookworm where one is

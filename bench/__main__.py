@@ -1,6 +1,7 @@
 """`make bench`: run every benchmark and print its figures (medians of repeats).
 
-    python -m bench [NAME ...]     # names: navigation gp planner link view guarantee
+    python -m bench [NAME ...]     # names: navigation gp planner link view guarantee soak
+    (soak, the chaos soak, runs only when named: `make soak`, `python -m bench.bench_soak -h`)
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ BENCHES = {
     "link": "bench.bench_link",
     "view": "bench.bench_view",
     "guarantee": "bench.bench_guarantee",
+    "soak": "bench.bench_soak",
 }
 
 
@@ -26,7 +28,7 @@ def main(argv: list[str]) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("names", nargs="*", metavar="NAME",
                    help=f"benchmarks to run (default all: {' '.join(BENCHES)})")
-    names = p.parse_args(argv).names or list(BENCHES)
+    names = p.parse_args(argv).names or [n for n in BENCHES if n != "soak"]
     if unknown := [n for n in names if n not in BENCHES]:
         p.error(f"unknown benchmark {' '.join(unknown)}; choose from {' '.join(BENCHES)}")
     failed = []
