@@ -260,6 +260,34 @@ class SimTable(_Table):
         return self.clock == "lockstep"
 
 
+SENSOR_KINDS = ("dvl4", "single-beam")
+
+
+def sensor_kind(where: str, x: Any) -> str:
+    if x not in SENSOR_KINDS:
+        raise ConfigError(f"{where}: {x!r} is not one of {list(SENSOR_KINDS)}")
+    return str(x)
+
+
+@dataclass(frozen=True)
+class SensorTable(_Table):
+    """The depth sounder (docs/design.md §4.2): "dvl4", the 4 beams of [sim] janus_deg and
+    azimuths_deg; or "single-beam", one range along an axis tilted tilt_deg from the vertical
+    towards tilt_azimuth_deg (from the bow, clockwise), its cone beam_width_deg wide (full
+    angle: Ping2 25-30). Range limits: [sim] max_range."""
+    kind: str = key("dvl4", sensor_kind)
+    beam_width_deg: float = key(25.0, number(ge=0, le=60))
+    tilt_deg: float = key(0.0, number(ge=0, le=45))
+    tilt_azimuth_deg: float = key(0.0, number(ge=-360, le=360))
+
+    def beams(self, sim: SimTable) -> tuple[float, tuple[float, ...], float]:
+        """(janus_deg, azimuths_deg, beam_width_deg) of the beams: [sim]'s four narrow
+        beams, or the one tilted cone."""
+        if self.kind == "dvl4":
+            return sim.janus_deg, sim.azimuths_deg, 0.0
+        return self.tilt_deg, (self.tilt_azimuth_deg,), self.beam_width_deg
+
+
 @dataclass(frozen=True)
 class MappingTable(_Table):
     journal: str = key("", text)
@@ -285,6 +313,7 @@ class MissionConfig(_Table):
     planner: PlannerTable
     vehicle: VehicleTable
     sim: SimTable
+    sensor: SensorTable
     mapping: MappingTable
     logger: LoggerTable
 

@@ -38,11 +38,14 @@ from domain.kernels import prior_mean
 
 
 def footprint(points: np.ndarray, spacing: float, samples: SampleSet | None = None,
-              lead: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              lead: float = 0.0, on_track: bool = False
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The fantasized retained soundings of a path: points (m + 1, 2), p_0 first; spacing the
     retention distance (m). Each segment gets ``n = max(1, ceil(2 len / spacing) - 1)``
     points at ``j len / n`` along it (j = 1..n), alternately (over the whole path)
-    ``spacing / 2`` left and right of it; those closer than `spacing` to a sample of
+    ``spacing / 2`` left and right of it (a 4-beam DVL's spread); `on_track` (a single
+    beam): ``n = max(1, ceil(16 len / spacing) - 1)`` on it, dense as soundings are, so that
+    about one a spacing is kept; those closer than `spacing` to a sample of
     `samples` or an earlier kept point are dropped (the retention rule). Returns the kept
     points (f, 2), before (m,) and after (m,): the points before step i are
     ``[:before[i]]``, and step i's reward counts ``[before[i]:after[i]]`` too: its own and
@@ -51,11 +54,12 @@ def footprint(points: np.ndarray, spacing: float, samples: SampleSet | None = No
     p = as_points(points)
     a, d = p[:-1], np.diff(p, axis=0)
     ln = np.hypot(d[:, 0], d[:, 1])
-    n = np.maximum(1, np.floor(2.0 * ln / spacing - 1e-9)).astype(np.int64)
+    n = np.maximum(1, np.floor((16.0 if on_track else 2.0) * ln / spacing - 1e-9)).astype(
+        np.int64)
     step = np.repeat(np.arange(len(d)), n)
     j = np.arange(len(step)) - np.repeat(np.cumsum(n) - n, n) + 1
     u = d[step] / np.maximum(ln[step], 1e-12)[:, None]
-    side = np.where(np.arange(len(step)) % 2 == 0, 0.5, -0.5) * spacing
+    side = np.where(np.arange(len(step)) % 2 == 0, 0.5, -0.5) * (0.0 if on_track else spacing)
     normal = np.stack([-u[:, 1], u[:, 0]], 1)
     pts = a[step] + u * (ln[step] * j / n[step])[:, None] + normal * side[:, None]
     ss = SampleSet(spacing)
@@ -192,16 +196,17 @@ class Statement(NamedTuple):
         return self.expected - float(ndtri(confidence)) * self.sd
 
 
-def statement(gp: LocalGP, level: float, beta: float, points: np.ndarray, lead: float = 0.0
-              ) -> Statement:
+def statement(gp: LocalGP, level: float, beta: float, points: np.ndarray, lead: float = 0.0,
+              on_track: bool = False) -> Statement:
     """The fallback statement of flying points (m + 1, 2) (p_0 = the start, first) on `gp`'s
-    data (module doc); footprints at `gp.params.retain_distance`, `lead` (m) as in
-    `footprint`."""
+    data (module doc); footprints at `gp.params.retain_distance`, `lead` (m) and `on_track`
+    as in `footprint`."""
     p = as_points(points)
     q = np.ascontiguousarray(p[1:])
     out = np.empty((len(q), 4))
     if len(q):
-        fp, before, after = footprint(p, float(gp.params.retain_distance), gp.samples, lead)
+        fp, before, after = footprint(p, float(gp.params.retain_distance), gp.samples, lead,
+                                      on_track)
         _variances(q, fp, before, after, out, *flat_model(gp.grid(), gp.kern, gp.prior))
     mu, v0, v1, v2 = out.T
     er, var = reward_moments(mu - level, np.sqrt(np.maximum(v0 - v1, 0.0)), beta * np.sqrt(v1),

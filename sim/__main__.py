@@ -25,6 +25,7 @@ EPILOG = bus.help_epilog(
     config_keys=["[sim] terrain, clock, dvl_rate, janus_deg, azimuths_deg, max_range, seed, "
                  "range_noise, nav_drift, heading_noise_deg, attitude_deg, dropout_prob",
                  "[vehicle] start, speed, depth", "[area] polygon (the vehicle's geofence)",
+                 "[sensor] kind, beam_width_deg, tilt_deg, tilt_azimuth_deg (the sounder)",
                  "heartbeat counters: pings (DVL pings produced), lseq, lseq_acked, retained, "
                  "retained_dropped, frames_resent, connects, holds, loiters, link_drops; "
                  "measured from the first segment to the final one (longest, ms): "

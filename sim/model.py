@@ -16,10 +16,12 @@ from sim.terrain import Terrain
 
 
 def sim_params(cfg: MissionConfig) -> SimParams:
-    """SimParams from the mission file's [vehicle] and [sim] tables."""
+    """SimParams from the mission file's [vehicle], [sim] and [sensor] tables."""
     s, v = cfg.sim, cfg.vehicle
+    janus, azimuths, width = cfg.sensor.beams(s)
     return SimParams(speed=v.speed, depth=v.depth, nav_rate=s.dvl_rate, dvl_rate=s.dvl_rate,
-                     janus_deg=s.janus_deg, azimuths_deg=s.azimuths_deg, max_range=s.max_range,
+                     janus_deg=janus, azimuths_deg=azimuths, beam_width_deg=width,
+                     max_range=s.max_range,
                      range_noise_abs_m=s.range_noise, nav_drift_m_per_sqrt_s=s.nav_drift,
                      heading_noise_deg=s.heading_noise_deg, roll_amplitude_deg=s.attitude_deg,
                      pitch_amplitude_deg=PITCH_PER_ROLL * s.attitude_deg,

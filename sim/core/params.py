@@ -44,6 +44,7 @@ class SimParams:
     dvl_rate: float = SimTable.dvl_rate  # Hz
     janus_deg: float = SimTable.janus_deg
     azimuths_deg: tuple[float, ...] = field(default=SimTable.azimuths_deg)
+    beam_width_deg: float = 0.0          # a beam's cone (full angle); 0: a narrow beam
     min_range: float = 0.5               # m, no bottom lock closer than this
     max_range: float = SimTable.max_range                  # m
     range_noise_abs_m: float = SimTable.range_noise

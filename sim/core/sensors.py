@@ -1,6 +1,6 @@
-"""Simulated navigation solution (DVL-aided INS) and 4-beam DVL ranges. Pure: the true
-state, terrain and `np.random.Generator` are arguments; every call draws a fixed number of
-random numbers (docs/design.md §4.2).
+"""Simulated navigation solution (DVL-aided INS) and the sounder's ranges: a 4-beam DVL, or
+a single wide beam. Pure: the true state, terrain and `np.random.Generator` are arguments;
+every call draws a fixed number of random numbers (docs/design.md §4.2).
 """
 
 from __future__ import annotations
@@ -18,6 +18,9 @@ from sim.core.vehicle import Pose, VehicleState
 from sim.terrain import Terrain
 
 DVL_FAULTS = (None, "off", "stuck", "garbage", "delayed")
+#: a wide beam's range is the shortest of its axis and two rings of CONE_RING rays, at ½
+#: and 1 × its half-angle, each ping's rings turned by a random angle
+CONE_RING = 6
 
 
 @dataclass(frozen=True)
@@ -55,10 +58,28 @@ class NavModel:
         )
 
 
+def cone_rays(axis: np.ndarray, half_angle: float, turn: np.ndarray) -> np.ndarray:
+    """The rays of wide beams: axis (k, 3) unit NED vectors (not along north), half_angle
+    rad, turn (k,) in [0, 1) (the rings' rotation, in ray spacings). Returns (k, 1 + 2
+    CONE_RING, 3) unit vectors: the axis, then the rings at half_angle / 2 and half_angle."""
+    e1 = np.cross(axis, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(axis, e1)
+    phi = 2.0 * np.pi * (np.arange(CONE_RING) + turn[:, None]) / CONE_RING       # (k, ring)
+    rays = [axis[:, None, :]]
+    for th in (0.5 * half_angle, half_angle):
+        side = np.cos(phi)[..., None] * e1[:, None] + np.sin(phi)[..., None] * e2[:, None]
+        rays.append(math.cos(th) * axis[:, None, :] + math.sin(th) * side)
+    return np.concatenate(rays, axis=1)
+
+
 class DVL:
-    """4-beam DVL ranging to the lake bed from the true pose, with range noise and without
-    bottom lock (NaN, False) beyond max_range, closer than min_range, over dry land or off
-    the grid, or at random (dropout_prob per beam): docs/design.md §4.2.
+    """The sounder: a 4-beam DVL (or any beams of janus_deg and azimuths_deg) ranging to the
+    lake bed from the true pose, with range noise and without bottom lock (NaN, False)
+    beyond max_range, closer than min_range, over dry land or off the grid, or at random
+    (dropout_prob per beam): docs/design.md §4.2. With beam_width_deg > 0 each beam is a
+    cone that returns its shortest range (the first echo): the minimum over `cone_rays`
+    that hit the bed.
 
     Fault switches (set `fault`): None (healthy); "off" (no bottom lock: all invalid);
     "stuck" (repeats the last output, flagged valid, exactly); "garbage" (uniform random
@@ -78,18 +99,19 @@ class DVL:
             raise ValueError(f"unknown DVL fault {fault!r}; one of {DVL_FAULTS}")
         self.fault = fault
 
-    def _draws(self, rng: np.random.Generator, m: int) -> tuple[np.ndarray, np.ndarray,
-                                                                  np.ndarray]:
+    def _draws(self, rng: np.random.Generator, m: int) -> np.ndarray:
         """Per-ping random numbers, drawn ping by ping in a fixed order (range noise,
-        dropout, fault values), so batched and single pings give identical streams."""
+        dropout, fault values, and a wide beam's ring turn), so batched and single pings give
+        identical streams: (3 or 4, m, nb)."""
         nb = len(self.p.azimuths_deg)
-        z, u, g = np.empty((3, m, nb))
+        out = np.empty((4 if self.p.beam_width_deg > 0 else 3, m, nb))
         for k in range(m):
-            z[k], u[k], g[k] = rng.standard_normal(nb), rng.random(nb), rng.random(nb)
-        return z, u, g
+            out[0, k], out[1:, k] = rng.standard_normal(nb), rng.random((len(out) - 1, nb))
+        return out
 
     def _measure_many(self, states: Sequence[VehicleState], terrain: Terrain,
-                      z: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                      z: np.ndarray, u: np.ndarray, turn: np.ndarray | None
+                      ) -> tuple[np.ndarray, np.ndarray]:
         p = self.p
         m = len(states)
         nb = len(p.azimuths_deg)
@@ -97,10 +119,14 @@ class DVL:
                          for s in states], dtype=float).reshape(m, 6)
         dirs = beam_directions_ned(pose[:, 3], pose[:, 4], pose[:, 5], p.janus_deg,
                                    p.azimuths_deg).reshape(m * nb, 3)
-        origins = np.repeat(pose[:, :3], nb, axis=0)
-        r, hit = terrain.cast_beams(origins, dirs, p.max_range)
-        r = r.reshape(m, nb)
-        hit = hit.reshape(m, nb)
+        if turn is not None:
+            dirs = cone_rays(dirs, math.radians(p.beam_width_deg) / 2, turn.reshape(-1))
+        rays = dirs.size // (3 * m * nb)
+        origins = np.repeat(pose[:, :3], nb * rays, axis=0)
+        r, hit = terrain.cast_beams(origins, dirs.reshape(-1, 3), p.max_range)
+        with np.errstate(all="ignore"):     # a beam none of whose rays hit stays NaN
+            r = np.fmin.reduce(r.reshape(m, nb, rays), axis=2)
+        hit = hit.reshape(m, nb, rays).any(axis=2)
         sigma = p.range_noise_abs_m + p.range_noise_frac * np.where(hit, r, 0.0)
         r = r + sigma * z
         valid = hit & (r >= p.min_range) & (r <= p.max_range) & ~(u < p.dropout_prob)
@@ -114,8 +140,8 @@ class DVL:
         m = len(states)
         if m == 0:
             return []
-        z, u, g = self._draws(rng, m)
-        ranges, valid = self._measure_many(states, terrain, z, u)
+        z, u, g, *turn = self._draws(rng, m)
+        ranges, valid = self._measure_many(states, terrain, z, u, turn[0] if turn else None)
         return [self._output(ranges[k], valid[k], g[k]) for k in range(m)]
 
     def _output(self, ranges: np.ndarray, valid: np.ndarray, g: np.ndarray

@@ -18,7 +18,8 @@ from sim.terrain import Terrain
 
 @dataclass(frozen=True)
 class DvlPing:
-    """One DVL output: t s, ping counter, ranges (nb,) m (NaN invalid), valid (nb,) bool."""
+    """One sounder output: t s, ping counter, ranges (nb,) m (NaN invalid), valid (nb,) bool
+    (nb = 4 for the DVL, 1 for a single beam)."""
 
     t: float
     ping: int

@@ -52,6 +52,8 @@ OUT_OF_RANGE = {
     ("mission", "origin"): [91.0, 0.0], ("area", "polygon_latlon"): [[0.0, 0.0], [1.0, 1.0]],
     ("area", "file"): "no-such-area.plan", ("prior", "line_latlon"): [[0.0, 0.0]],
     ("prior", "file"): "no-such-line.geojson",
+    ("sensor", "kind"): "multibeam", ("sensor", "beam_width_deg"): 61.0,
+    ("sensor", "tilt_deg"): -1.0, ("sensor", "tilt_azimuth_deg"): 400.0,
 }
 ANY_STRING = {("mission", "name"), ("sim", "terrain"), ("mapping", "journal")}
 REQUIRED = {("area", "polygon"), ("prior", "line"), ("vehicle", "start")}

@@ -114,7 +114,7 @@ def test_counters_per_reason() -> None:
     core.on_dvl(0.3, [0.2, 23.5, 24.0, 23.2], ALL)
     core.on_dvl(0.4, [90.0, 23.5, 24.0, 23.2], ALL)
     assert beam_counts(core) == {"invalid_flag": 1, "non_finite": 2, "out_of_range": 2,
-                                 "stuck": 0, "bad_depth": 0, "disagreement": 0}
+                                 "stuck": 0, "bad_depth": 0, "disagreement": 0, "jump": 0}
     # a beam that disagrees wildly with the other three
     res = core.on_dvl(0.5, [23.0, 23.5, 60.0, 23.2], ALL)
     assert res[2].tolist() == [0, 1, 3]

@@ -1,9 +1,11 @@
-"""Navigation core: DVL beam ranges + navigation solution → lake-bed soundings.
+"""Navigation core: the sounder's beam ranges (a 4-beam DVL's, a single beam's) + navigation
+solution → lake-bed soundings.
 
 Pure (no bus, no clock): navigation solutions and pings are passed in with their vehicle
 times. The beam geometry (docs/CONVENTIONS.md, `domain.geometry`), the pose at a ping's time,
 a ping's wait for its nav and the per-beam quality checks (the first failing reason counted,
-`BEAM_REASONS`) are docs/design.md §4.2. Other counters: per ping `pings`, `pending` (waited
+`BEAM_REASONS`; a ping of fewer than 3 beams gets the jump test instead of the disagreement
+test) are docs/design.md §4.2. Other counters: per ping `pings`, `pending` (waited
 for a nav), `no_pose`; per nav `nav`, `nav_rejected` (non-finite), `nav_out_of_order`;
 output `soundings`.
 """
@@ -26,7 +28,7 @@ FloatArray = NDArray[np.float64]
 Soundings = tuple[FloatArray, FloatArray, NDArray[np.uint8]]
 
 BEAM_REASONS = ("invalid_flag", "non_finite", "out_of_range", "stuck", "bad_depth",
-                "disagreement")
+                "disagreement", "jump")
 COUNTER_NAMES = ("nav", "nav_rejected", "nav_out_of_order", "pings", "pending", "no_pose",
                  "soundings") + BEAM_REASONS
 
@@ -48,6 +50,9 @@ class NavigationCore:
     (0: never). max_nav_gap_s: the longest interval between two solutions to interpolate
     across (s). nav_buffer_s: how much navigation history to keep (s). max_wait_s: how long
     a ping newer than the latest solution may wait for the next one (s; 0 = never wait).
+    jump_window_s, jump_min: a ping of fewer than 3 beams has no disagreement test; each of
+    its soundings is tested against the median depth of the soundings such pings gave in the
+    last jump_window_s (s), when there are at least jump_min, with the same tolerance.
     """
 
     def __init__(self, janus_deg: float = DEFAULT_JANUS_DEG,
@@ -55,7 +60,8 @@ class NavigationCore:
                  min_range: float = 0.5, max_range: float = 80.0,
                  max_beam_disagreement: float = 0.5, disagreement_floor_m: float = 3.0,
                  stuck_pings: int = 10, max_nav_gap_s: float = 1.0,
-                 nav_buffer_s: float = 30.0, max_wait_s: float = 0.5) -> None:
+                 nav_buffer_s: float = 30.0, max_wait_s: float = 0.5,
+                 jump_window_s: float = 2.0, jump_min: int = 3) -> None:
         if not 0 <= min_range < max_range:
             raise ValueError(f"need 0 <= min_range < max_range, got {min_range}, {max_range}")
         self.janus_deg = float(janus_deg)
@@ -79,6 +85,9 @@ class NavigationCore:
         self._pending: deque[tuple[float, Any, Any, Any, Any, Any]] = deque()
         self._stuck_last = [math.nan] * self.nb
         self._stuck_run = [0] * self.nb
+        self.jump_window_s = float(jump_window_s)
+        self.jump_min = int(jump_min)
+        self._recent: deque[tuple[float, float]] = deque()   # (t, depth) for the jump test
 
     # ------------------------------------------------------------------ navigation
     def on_nav(self, t: float, north: float, east: float, depth: float, heading: float,
@@ -126,7 +135,7 @@ class NavigationCore:
             if pose is None:
                 self.counters["no_pose"] += 1
             out.append((tp, tag, None if pose is None
-                        else self._process(pose, ranges, valid, janus, az)))
+                        else self._process(tp, pose, ranges, valid, janus, az)))
         return out
 
     def expire_pending(self, t_now: float) -> list[tuple[float, Any, None]]:
@@ -162,7 +171,8 @@ class NavigationCore:
     def on_dvl(self, t: float, ranges: ArrayLike, valid: ArrayLike, tag: Any = None,
                janus_deg: float | None = None, azimuths_deg: Sequence[float] | None = None
                ) -> Soundings | None:
-        """One ping at vehicle time t: ranges (nb,) m, valid (nb,) flags.
+        """One ping at vehicle time t: ranges (nb,) m, valid (nb,) flags (nb: the core's, or
+        that of azimuths_deg when given).
 
         Returns (points (k, 2) north/east m, depths (k,) m, beams (k,) uint8) — possibly
         empty when every beam fails a check — or None when there is no pose for t (counted
@@ -184,7 +194,7 @@ class NavigationCore:
         if pose is None:
             self.counters["no_pose"] += 1
             return None
-        return self._process(pose, ranges, valid, janus_deg, azimuths_deg)
+        return self._process(t, pose, ranges, valid, janus_deg, azimuths_deg)
 
     def _geometry(self, janus_deg: float | None, azimuths_deg: Sequence[float] | None
                   ) -> list[tuple[float, ...]]:
@@ -192,21 +202,23 @@ class NavigationCore:
             return self._body
         j = self.janus_deg if janus_deg is None else float(janus_deg)
         az = self.azimuths_deg if azimuths_deg is None else tuple(azimuths_deg)
-        if len(az) != self.nb:
-            raise ValueError(f"expected {self.nb} azimuths, got {len(az)}")
         return [tuple(map(float, row)) for row in beam_vectors_body(j, az)]
 
-    def _process(self, pose: tuple[float, float, float, float, float, float],
+    def _process(self, t: float, pose: tuple[float, float, float, float, float, float],
                  ranges: Any, valid: Any, janus_deg: float | None,
                  azimuths_deg: Sequence[float] | None) -> Soundings:
-        nb = self.nb
+        body = self._geometry(janus_deg, azimuths_deg)
+        nb = len(body)
         try:
             rl = [float(x) for x in np.asarray(ranges, dtype=float).reshape(nb)]
             vl = [bool(x) for x in np.asarray(valid).reshape(nb)]
         except (ValueError, TypeError):
             self.counters["non_finite"] += nb
             return no_soundings()
-        body = self._geometry(janus_deg, azimuths_deg)
+        if nb > len(self._stuck_run):
+            grow = nb - len(self._stuck_run)
+            self._stuck_last += [math.nan] * grow
+            self._stuck_run += [0] * grow
         n, e, d, h, p, r = pose
         ch, sh = math.cos(h), math.sin(h)
         cp, sp = math.cos(p), math.sin(p)
@@ -251,6 +263,8 @@ class NavigationCore:
             good = [k for k in kept if abs(k[3] - med) <= tol]
             c["disagreement"] += len(kept) - len(good)
             kept = good
+        elif nb < 3:
+            kept = self._jump_test(t, kept)
         k = len(kept)
         c["soundings"] += k
         if k == 0:
@@ -259,3 +273,19 @@ class NavigationCore:
         dep = np.array([q[3] for q in kept], dtype=float)
         beams = np.array([q[0] for q in kept], dtype=np.uint8)
         return pts, dep, beams
+
+    def _jump_test(self, t: float, kept: list[tuple[int, float, float, float]]
+                   ) -> list[tuple[int, float, float, float]]:
+        """The soundings of a ping with too few beams for the disagreement test, without
+        those off the recent soundings' median by more than the disagreement tolerance."""
+        recent = self._recent
+        while recent and recent[0][0] < t - self.jump_window_s:
+            recent.popleft()
+        if len(recent) >= self.jump_min:
+            med = statistics.median(d for _, d in recent)
+            tol = max(self.disagreement_floor_m, self.max_beam_disagreement * abs(med))
+            good = [k for k in kept if abs(k[3] - med) <= tol]
+            self.counters["jump"] += len(kept) - len(good)
+            kept = good
+        recent.extend((t, k[3]) for k in kept)
+        return kept

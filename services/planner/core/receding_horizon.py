@@ -98,6 +98,8 @@ class RecedingHorizon:
         self.beta = cfg.objective.beta
         self.confidence = cfg.objective.confidence
         self.delay = pl.sample_delay_s
+        # the fallback's footprint (domain.fallback): a single beam's soundings are on the track
+        self.on_track = cfg.sensor.kind == "single-beam"
         self.params, self.prior = gp_model(cfg)
         # the map's models by valid_from_seq (0: the mission file's), [gp] adapt "ml"
         self.adapt = cfg.gp.adapt == "ml"
@@ -250,7 +252,7 @@ class RecedingHorizon:
         path = self.planner.fallback(State(*root), k, self.steps, objective, self.area, res)
         st = fallback.statement(gp, self.level, self.beta,
                                 np.vstack([[root[1], root[2]], path.points]),
-                                lead=self.delay * self.speed)
+                                lead=self.delay * self.speed, on_track=self.on_track)
         return {"fallback_expected": st.expected, "fallback_sd": st.sd,
                 "fallback_bound": st.bound(self.confidence)}
 
