@@ -22,10 +22,11 @@ from typing import Any, TypeVar
 
 import zenoh
 
+from common import health
 from common.health import HEALTH_FILE_ENV  # the file each heartbeat touches; unset = none
 from domain import config as mission_config
 from proto import keys
-from proto.messages import Heartbeat
+from proto.messages import Heartbeat, VehicleEvent
 from proto.schema import Message, ProtoError
 
 log = logging.getLogger("isobath")
@@ -108,6 +109,9 @@ class Runtime:
         self.loops = 0
         self.exit_code = 0
         self._hb_pub: Any = None
+        self._ev_pub: Any = None
+        self._node: Any = None
+        self.degraded: str | None = None    # why the node's work is not advancing (§6)
         self._hb_last = 0.0
         self._loop_wall = time.monotonic()      # the loop's last turn (the watchdog reads it)
         self.health_file = os.environ.get(HEALTH_FILE_ENV) or None
@@ -177,13 +181,26 @@ class Runtime:
         self.counters[key] += n
         return self.counters[key]
 
-    def reject(self, key: str, what: str, why: object = "", n: int = 1) -> int:
+    def reject(self, key: str, what: str, why: object = "", n: int = 1,
+               event: str | None = None) -> int:
         """Count a rejected or dropped input under `key` and log it sparsely (the first 20, then
-        every 1000th: a flood of bad input must not flood the log); the counter's new value."""
+        every 1000th: a flood of bad input must not flood the log), with a vehicle event of
+        kind `event` as often; the counter's new value."""
         c = self.count(key, n)
         if c <= 20 or c % 1000 == 0:
             log.warning("%s %s (%s #%d)%s", self.name, what, key, c, f": {why}" if why else "")
+            if event:
+                self.event(event, f"{what} ({key} #{c}): {why}")
         return c
+
+    def event(self, kind: str, detail: str) -> None:
+        """Raise a vehicle event `kind` ("clock", "degraded": docs/design.md §6), stamped
+        with the node's vehicle time, its detail prefixed with this service's name."""
+        if self._ev_pub is None:
+            self._ev_pub = self.publisher(keys.vehicle_event(self.vehicle))
+        t = getattr(self._node, "vehicle_time", None) or 0.0
+        self._ev_pub.put(VehicleEvent(t=max(0.0, t), kind=kind,
+                                      detail=f"{self.name}: {detail}").encode())
 
     def decode(self, cls: type[M], payload: bytes, key: str = "") -> M | None:
         """Decode a payload; on failure count `rejected.<message>` and log, return None."""
@@ -204,6 +221,7 @@ class Runtime:
         """Run until stopped. Returns the exit code."""
         token = self.session.liveliness().declare_token(keys.health(self.name, self.vehicle))
         self._hb_pub = self.publisher(keys.heartbeat(self.name, self.vehicle), reliable=False)
+        self._node = node
         node.start(self)
         next_tick = time.monotonic()
         self._loop_wall = next_tick
@@ -271,6 +289,16 @@ class Runtime:
         if wall - self._hb_last < HEARTBEAT_PERIOD_S:
             return
         self._hb_last = wall
+        why = node.degraded() if hasattr(node, "degraded") else None
+        if why != self.degraded:
+            if why and not self.degraded:
+                log.error("%s degraded: %s", self.name, why)
+                self.event("degraded", why)
+            elif not why:
+                log.warning("%s no longer degraded (was: %s)", self.name, self.degraded)
+            self.degraded = why
+        if why or "degraded" in self.counters:
+            self.counters["degraded"] = int(bool(why))
         counters = {**self.counters, **(getattr(node, "counters", None) or {})}
         hb = Heartbeat(service=self.name, pid=os.getpid(), wall=wall, loops=self.loops,
                        counters={k: int(v) for k, v in counters.items()},
@@ -281,7 +309,7 @@ class Runtime:
         try:
             tmp = f"{self.health_file}.tmp"
             with open(tmp, "w") as f:
-                f.write(f"{self.name} {os.getpid()} {wall:.3f} {self.loops}\n")
+                f.write(health.line(self.name, os.getpid(), wall, self.loops, why))
             os.replace(tmp, self.health_file)
         except OSError as e:
             self.counters["health_file_errors"] += 1

@@ -7,7 +7,10 @@ It only listens (plus the planner's `auv/V/plan/records` query, or the logger's 
 when the planner is gone, to fill what it missed when it joined late), so it can run next
 to a mission at any time. The mission's length is the one its planner runs (the epochs'
 `mission_steps`), whatever the local mission file says. Exit 1 with the reason when the
-planner has been gone for `--lost-timeout` s before the mission completed. The mission's
+planner has been gone for `--lost-timeout` s before the mission completed. A service that
+reports itself degraded (its input rejected persistently, or its work not advancing:
+docs/design.md §6), and each clock event (a stamp dropped, a clock re-synced), is printed
+when its vehicle event arrives, and the degraded ones again at the end. The mission's
 summary comes afterwards from the log: `isobath report DATA_DIR --config MISSION.toml`.
 """
 
@@ -25,7 +28,7 @@ from common.queries import query_recent
 from domain import config as mcfg
 from isobath import procs
 from isobath.mission import DEFAULT_CONFIG, Follower
-from isobath.summary import guarantee, guarantee_text
+from isobath.summary import guarantee, guarantee_text, health
 from proto import keys
 
 SERVICES = ("router", "logger", "mapping", "navigation", "gateway", "planner")
@@ -72,12 +75,17 @@ def watch(session: zenoh.Session, f: Follower, fallback: int, args: Any, t0: flo
     up: set[str] | None = None
     seen: set[str] = set()
     lost_at: float | None = None
+    told = 0         # vehicle events looked at for degraded / clock ones
     try:
         f.reconcile(session)     # joined late: what the planner published before this session
         while len(f.bounds) < (steps := mission_steps(f, fallback)):
             f.poll(session)
             if turn is not None:
                 turn()
+            for e in f.events[told:]:
+                if e.kind in ("degraded", "clock"):
+                    print(f"\n{e.kind}: {e.detail} (vehicle t {e.t:.1f} s)", file=sys.stderr)
+            told = len(f.events)
             alive = {s for s in SERVICES if live.alive(s)}
             if alive != up:
                 gone, came = sorted((up or set()) - alive), sorted(alive - (up or set()))
@@ -112,6 +120,11 @@ def watch(session: zenoh.Session, f: Follower, fallback: int, args: Any, t0: flo
               file=sys.stderr)
         g = guarantee(list(f.epochs.values()), list(f.bounds.values()), steps)
         print("\n".join(guarantee_text(g)).replace("**", ""), file=sys.stderr)
+        h = health(f.events)
+        for d in h["degraded"]:
+            print(f"degraded: {d}", file=sys.stderr)
+        if h["clock_events"]:
+            print(f"clock events: {len(h['clock_events'])}", file=sys.stderr)
         return 0
     except KeyboardInterrupt:
         print("\ninterrupted", file=sys.stderr)

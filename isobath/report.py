@@ -85,6 +85,10 @@ def _summary_rows(data: ReportData) -> list[tuple[str, str]]:
         ("soundings published / ingested",
          f"{_fmt(snd.get('published'), 0)} / {_fmt(snd.get('ingested'), 0)}"),
         ("retained samples", _fmt(s.get("samples"), 0)),
+        ("health (docs/design.md §6)", "; ".join(f"**degraded**: {d}" for d in
+                                                 s.get("degraded") or []) or "not degraded"),
+        ("clock events (stamps dropped, clocks re-synced)",
+         _fmt(len(s["clock_events"]), 0) if "clock_events" in s else NA),
         ("distance travelled", _fmt(s.get("distance_m"), 0, "m")),
         ("isobath level", _fmt(iso.get("level", level_of(data)), 1, "m")),
         ("isobath F1 (deeper than level)", _fmt(iso.get("f1"), 3)),

@@ -312,7 +312,19 @@ def build_summary(cfg: MissionConfig, f: Any, snap: Any, terrain_path: Path,
         "mission_wall_s": mission_wall_s,
         "exit_codes": exit_codes,
         "terrain": str(terrain_path),
+        **health(getattr(f, "events", [])),
     }
+
+
+def health(events: list[Any]) -> dict[str, list[str]]:
+    """summary.json's `degraded` (each service's first degraded reason: its map or plan did
+    not advance, docs/design.md §6) and `clock_events` (stamps dropped, clocks re-synced)."""
+    first: dict[str, str] = {}
+    for e in events:
+        if e.kind == "degraded":
+            first.setdefault(e.detail.partition(":")[0], e.detail)
+    return {"degraded": list(first.values()),
+            "clock_events": [e.detail for e in events if e.kind == "clock"]}
 
 
 def write_outputs(out: Path, cfg: MissionConfig, summary: dict[str, Any], f: Any, snap: Any,

@@ -309,6 +309,7 @@ class Bound(Message):
 EVENT_KINDS = (
     "link_up", "link_down", "segment_sent", "segment_accepted", "segment_reached",
     "segment_rejected", "hold", "loiter", "contingency", "mission_complete", "error",
+    "clock", "degraded",    # a stamp dropped or a clock re-synced; a service degraded (§6)
 )
 
 

@@ -61,6 +61,9 @@ class MappingNode:
         c["samples"] = self.core.last_seq
         return c
 
+    def degraded(self) -> str | None:
+        return self.seq.degraded(time.monotonic())
+
     def start(self, rt: Runtime) -> None:
         self.rt = rt
         v = self.vehicle
@@ -117,6 +120,12 @@ class MappingNode:
                            "backwards")
         if out.gap_opened:
             self.rt.count("gaps")
+        for b, why in out.outliers:      # docs/design.md §4.1
+            self.rt.reject("clock.batch_outliers", f"dropped soundings batch ping {b.ping} "
+                           f"t={b.t:.3f}", why, event="clock")
+        for moved in out.resyncs:
+            self.rt.reject("clock.batch_resyncs", f"soundings stream moved {moved:+.3f}",
+                           "batches in a row agree on it: followed", event="clock")
         for r in out.ready:
             s = r.batch
             bad, fitted = self.core.rejected, len(self.core.models)

@@ -29,7 +29,7 @@ class NavigationNode:
         """`sim`: the mission's [sim] table (the DVL's geometry and range)."""
         self.core = NavigationCore(janus_deg=sim.janus_deg, azimuths_deg=sim.azimuths_deg,
                                    max_range=sim.max_range, max_wait_s=MAX_WAIT_S)
-        self.stream = SoundingsStream(self.core)
+        self.stream = SoundingsStream(self.core, rate=sim.clock_factor)
         self.catch_up = CatchUp(time.monotonic())
         self.vehicle = vehicle
         self.classes = {keys.nav(vehicle): msg.Nav, keys.dvl(vehicle): msg.Dvl}
@@ -43,6 +43,9 @@ class NavigationNode:
         return {**{f"qc.{k}": int(v) for k, v in self.core.counters.items()},
                 "soundings_published": self.stream.published,
                 "replay_published": self.stream.republished}
+
+    def degraded(self) -> str | None:
+        return self.stream.degraded(time.monotonic())
 
     def start(self, rt: Runtime) -> None:
         self.rt = rt
@@ -65,7 +68,10 @@ class NavigationNode:
         m = self.rt.decode(self.classes[key], payload, key)
         if m is None:
             return
-        out = self.stream.offer(m)
+        out = self.stream.offer(m, time.monotonic())
+        for n in self.stream.notices:    # stamps dropped as outliers, clocks re-synced
+            self.rt.reject(*n, event="clock")
+        self.stream.notices.clear()
         if isinstance(out, Duplicate):
             self.rt.reject(*out)
             return

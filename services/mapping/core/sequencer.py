@@ -1,10 +1,14 @@
 """Soundings batches in DVL-ping order, exactly once; gaps filled from navigation's history
-(the rules: docs/design.md §4.3). Pure: the current time (s, any monotonic clock) is an argument
-wherever it matters.
+(the rules: docs/design.md §4.3). A batch far from the stream (its ping far ahead, its time
+not after the last or far after it: §4.1) is held until AGREE in a row agree (the stream
+moved: they are followed) or one within reach comes (they were outliers: dropped and noted,
+their pings still free). Pure: the current time (s, any monotonic
+clock) is an argument wherever it matters.
 """
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass, field
 
@@ -12,6 +16,10 @@ from proto.messages import Soundings
 
 GAP_WAIT_S = 0.3
 HISTORY_RETRY_S = 1.0
+#: held: pings this far ahead, times more than AHEAD_S + PING_PERIOD_S per ping after the last
+AHEAD_S, PING_PERIOD_S, AHEAD_PINGS, AGREE = 10.0, 2.0, 1000, 3
+#: degraded: a gap open this long (s), or DROPS_DEGRADED outliers within DROPS_WINDOW_S
+GAP_DEGRADED_S, DROPS_DEGRADED, DROPS_WINDOW_S = 30.0, 10, 60.0
 
 
 @dataclass(frozen=True)
@@ -41,6 +49,9 @@ class Sequenced:
     ready: list[Released] = field(default_factory=list)
     duplicates: list[Duplicate] = field(default_factory=list)
     gap_opened: bool = False
+    #: (batch, why) dropped as implausible; the batch-time jumps followed (s)
+    outliers: list[tuple[Soundings, str]] = field(default_factory=list)
+    resyncs: list[float] = field(default_factory=list)
 
 
 class BatchSequencer:
@@ -53,7 +64,7 @@ class BatchSequencer:
     """
 
     def __init__(self, last_ping: int | None = None, last_t: float = -math.inf,
-                 soundings: int = 0) -> None:
+                 soundings: int = 0, rate: float | None = None) -> None:
         self.last_ping = last_ping
         self.last_t = float(last_t)
         self.soundings = int(soundings)
@@ -62,22 +73,29 @@ class BatchSequencer:
         self.waiting: dict[int, Soundings] = {}         # by ping: batches ahead of a gap
         self.gap_since: float | None = None
         self.asked_at: float | None = None               # a history request is pending
+        self.rate = rate                                 # the mission clock's factor
+        self._released_at = 0.0                          # `now` of the last release
+        self.far: list[Soundings] = []                   # held far from the stream, in a row
+        self._drops: collections.deque[float] = collections.deque(maxlen=DROPS_DEGRADED)
 
     def offer(self, s: Soundings, now: float) -> Sequenced:
         """One live batch, received at time ``now``."""
         return self._offer(s, now, False, Sequenced())
 
-    def _offer(self, s: Soundings, now: float, authoritative: bool, out: Sequenced) -> Sequenced:
-        if self.last_ping is not None and (s.ping <= self.last_ping or s.t <= self.last_t):
+    def _offer(self, s: Soundings, now: float, authoritative: bool, out: Sequenced,
+               checked: bool = False) -> Sequenced:
+        if self.last_ping is not None and s.ping <= self.last_ping:
             out.duplicates.append(Duplicate(s, self.last_ping, self.last_t))
+            return out
+        if not (authoritative or checked) and self._far_ahead(s, now, out):
             return out
         if not authoritative and self.catching_up:
             self.waiting[s.ping] = s          # live batches wait for the history answer
             return out
         if self.last_ping is None or s.ping == self.last_ping + 1 or authoritative:
-            self._release(s, out)
+            self._release(s, now, out)
             while self.last_ping is not None and self.last_ping + 1 in self.waiting:
-                self._release(self.waiting.pop(self.last_ping + 1), out)
+                self._release(self.waiting.pop(self.last_ping + 1), now, out)
             if not self.waiting:
                 self.gap_since = None
             return out
@@ -86,6 +104,44 @@ class BatchSequencer:
             self.gap_since = now
             out.gap_opened = True
         return out
+
+    def _far_ahead(self, s: Soundings, now: float, out: Sequenced) -> bool:
+        """Whether `s` is held (module docstring): AGREE in a row, each just after the one
+        before, are followed (they go on as usual); one within reach drops those held."""
+        f, last = self.far, self.last_ping
+        slack = AHEAD_S + PING_PERIOD_S * (s.ping - (last or 0)) + (self.rate or 0.0) * max(
+            0.0, now - self._released_at)
+        near = last is None or (s.ping <= last + AHEAD_PINGS
+                                and self.last_t < s.t <= self.last_t + slack)
+        if near or (f and not (f[-1].ping < s.ping and f[-1].t < s.t <= f[-1].t + AHEAD_S)):
+            self._drop([(b, f"ping {b.ping} t={b.t:.3f} far from the stream's last (ping "
+                         f"{last} t={self.last_t:.3f}): an outlier") for b in f], now, out)
+            f.clear()
+            if near:
+                return False
+        f.append(s)
+        if len(f) < AGREE:
+            return True
+        out.resyncs.append(f[0].t - self.last_t)
+        held, self.far = f[:], []
+        for b in held:      # the stream moved: on as usual (a ping ahead opens a gap)
+            self._offer(b, now, False, out, checked=True)
+        return True
+
+    def _drop(self, dropped: list[tuple[Soundings, str]], now: float, out: Sequenced) -> None:
+        self._drops.extend(now for _ in dropped)
+        out.outliers += dropped
+
+    def degraded(self, now: float) -> str | None:
+        """Why the map's input is not advancing (docs/design.md §6), or None."""
+        if self.gap_since is not None and now - self.gap_since > GAP_DEGRADED_S:
+            return (f"soundings after ping {self.last_ping} missing for "
+                    f"{now - self.gap_since:.0f} s (navigation's history does not fill them)")
+        d = self._drops
+        if len(d) == d.maxlen and now - d[0] < DROPS_WINDOW_S:
+            return (f"input rejected persistently: {len(d)} implausible soundings batches "
+                    f"dropped in {now - d[0]:.0f} s")
+        return None
 
     def history_due(self, now: float) -> float | None:
         """The time after which to ask navigation's history now (then asked again only after
@@ -117,9 +173,10 @@ class BatchSequencer:
         self.catching_up = False
         return out
 
-    def _release(self, s: Soundings, out: Sequenced) -> None:
+    def _release(self, s: Soundings, now: float, out: Sequenced) -> None:
         self.last_t = s.t
         self.last_ping = s.ping
+        self._released_at = now
         self.soundings += len(s.depths)
         if self.vehicle_time is None or s.t > self.vehicle_time:
             self.vehicle_time = s.t

@@ -1,7 +1,9 @@
 """Navigation's streams: nav and DVL messages, each once, into soundings batches; the recent
 batches a restarted mapping asks for; the catch-up of a starting navigation from the logger
-(docs/design.md §6). Nav not after the last nav time, and DVL pings not after the last ping,
-are duplicates (a replay, or frames a restarted gateway hands on again) and are dropped.
+(docs/design.md §6). Nav and DVL stamps, and ping numbers, pass a `common.timebase`
+plausibility window (§4.1): a repeat of a recent stamp is a duplicate (a replay, or frames a
+restarted gateway hands on again) and is dropped; a stamp far from its stream is held until
+it proves an outlier (dropped, noted) or the stream's clock moved (re-synced, none lost).
 
 Pure: the current time (s, any monotonic clock) is an argument wherever it matters.
 """
@@ -14,6 +16,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any, NamedTuple
 
+from common.timebase import DUPLICATE, RESYNC, StreamClock
 from proto import messages as msg
 from services.navigation.core.nav_core import MAX_WAIT_S, NavigationCore, no_soundings
 
@@ -26,6 +29,12 @@ REPLAY_RETRY_S = 0.5
 REPLAY_GIVE_UP_S = 10.0
 #: no logger token visible this long after start: there is none, go live without a replay
 LOGGER_WAIT_S = 2.0
+#: a stamp more than this (vehicle s, or pings) past its stream's last is held (§4.1)
+AHEAD_S, AHEAD_PINGS = 10.0, 1000
+#: degraded: moving this long (vehicle s) without a sounding, or this many outliers dropped
+#: within DROPS_WINDOW_S of the receiver's clock
+NO_SOUNDINGS_S, DROPS_DEGRADED, DROPS_WINDOW_S = 30.0, 10, 60.0
+MOVING_M_S = 0.1
 
 class Duplicate(NamedTuple):
     """A dropped input: its counter, what it was and why (`Runtime.reject`'s arguments)."""
@@ -42,8 +51,17 @@ class SoundingsStream:
     `published` counts the soundings published, `republished` the batches a replay published.
     """
 
-    def __init__(self, core: NavigationCore, history_batches: int = HISTORY_BATCHES) -> None:
+    def __init__(self, core: NavigationCore, history_batches: int = HISTORY_BATCHES,
+                 rate: float | None = None) -> None:
+        """`rate`: the mission clock's factor (None: lockstep), for the time windows."""
         self.core = core
+        self.clocks = {"nav": StreamClock(AHEAD_S, rate), "dvl": StreamClock(AHEAD_S, rate),
+                       "ping": StreamClock(AHEAD_PINGS)}
+        #: dropped outliers and re-syncs, (counter, what, why), for the node to report
+        self.notices: list[Duplicate] = []
+        self._drops: collections.deque[float] = collections.deque(maxlen=DROPS_DEGRADED)
+        self._quiet_since: float | None = None     # moving without soundings since (vehicle t)
+        self._last_sounding: float | None = None
         self.history: collections.deque[tuple[float, bytes]] = collections.deque(
             maxlen=history_batches)
         self.history_from = -math.inf
@@ -55,20 +73,55 @@ class SoundingsStream:
         self._publish_after = -math.inf    # replay: batches up to this were published
         self._replaying = False
 
-    def offer(self, m: msg.Nav | msg.Dvl) -> list[bytes] | Duplicate:
-        """One nav or DVL message: the batches it releases, or why it is dropped."""
+    def offer(self, m: msg.Nav | msg.Dvl, now: float = 0.0) -> list[bytes] | Duplicate:
+        """One nav or DVL message received at `now` (the receiver's clock, s): the batches it
+        (and any held message it releases) gives, or why it is dropped as a duplicate."""
+        name = "nav" if isinstance(m, msg.Nav) else "dvl"
+        last_nav, last_ping = self.last_nav_t, self.last_ping
+        got = self._pass(name, m.t, m, now)
+        out: list[bytes] = []
+        for x in got or []:
+            if name == "nav":
+                out += self._nav(x)
+            elif (pinged := self._pass("ping", x.ping, x, now)) is None:
+                got = None
+            else:
+                out += [b for p in pinged for b in self._dvl(p)]
+        if got is not None or out:
+            return out
         if isinstance(m, msg.Nav):
-            if m.t <= self.last_nav_t:
-                return Duplicate("nav_duplicates", f"dropped nav t={m.t:.3f}", "not after the "
-                                 f"last nav t={self.last_nav_t:.3f} (a duplicate, or time "
-                                 "going backwards)")
-            self.last_nav_t = self.vehicle_time = m.t
-            # pings that waited for this nav
-            return self._batches(self.core.on_nav(m.t, m.north, m.east, m.depth, m.heading,
-                                                  m.pitch, m.roll, m.speed))
-        if self.last_ping is not None and m.ping <= self.last_ping:
-            return Duplicate("dvl_duplicates", f"dropped dvl ping {m.ping} (t={m.t:.3f})",
-                             f"not after the last ping {self.last_ping} (a duplicate)")
+            return Duplicate("nav_duplicates", f"dropped nav t={m.t:.3f}", "not after the "
+                             f"last nav t={last_nav:.3f} (a duplicate, or time going backwards)")
+        return Duplicate("dvl_duplicates", f"dropped dvl ping {m.ping} (t={m.t:.3f})",
+                         f"not after the last ping {last_ping} (a duplicate)")
+
+    def _pass(self, name: str, stamp: float, m: Any, now: float) -> list[Any] | None:
+        """Stream `name`'s window: the messages to process now; None: a duplicate."""
+        c = self.clocks[name]
+        ref = self.last_nav_t if name == "dvl" and math.isfinite(self.last_nav_t) else None
+        got = c.offer(stamp, now, m, ref)
+        if got.verdict == DUPLICATE:
+            return None
+        for st, _, why in got.dropped:
+            self._drops.append(now)
+            self.notices.append(Duplicate(f"clock.{name}_outliers", f"dropped {name} "
+                                          f"{st:.3f}", why))
+        if got.verdict == RESYNC:
+            self.notices.append(Duplicate(f"clock.{name}_resyncs", f"{name} clock moved "
+                                          f"{got.moved:+.3f}", f"{c.agree} consecutive stamps "
+                                          "agree on it: re-synchronised, none dropped"))
+        return [it for _, it in got.accepted]
+
+    def _nav(self, m: msg.Nav) -> list[bytes]:
+        self.last_nav_t = self.vehicle_time = m.t
+        moving = abs(m.speed) > MOVING_M_S
+        self._quiet_since = (self._quiet_since if self._quiet_since is not None else m.t) \
+            if moving else None
+        # pings that waited for this nav
+        return self._batches(self.core.on_nav(m.t, m.north, m.east, m.depth, m.heading,
+                                              m.pitch, m.roll, m.speed))
+
+    def _dvl(self, m: msg.Dvl) -> list[bytes]:
         self.last_ping = m.ping
         # pings that waited too long for their nav are published (empty), never dropped
         out = self._batches(self.core.expire_pending(m.t))
@@ -78,6 +131,20 @@ class SoundingsStream:
         if got is None and self.core.counters["pending"] > pending:
             return out    # waits for a newer nav, which releases it
         return out + self._batches([(m.t, m.ping, got)])
+
+    def degraded(self, now: float) -> str | None:
+        """Why this stream's work is not advancing (docs/design.md §6), or None."""
+        if (self._quiet_since is not None and self.vehicle_time is not None
+                and self.vehicle_time - self._quiet_since > NO_SOUNDINGS_S):
+            last = "none yet" if self._last_sounding is None else \
+                f"the last at t={self._last_sounding:.1f}"
+            return (f"no DVL soundings for {self.vehicle_time - self._quiet_since:.0f} s of "
+                    f"vehicle time while the vehicle moves ({last})")
+        d = self._drops
+        if len(d) == d.maxlen and now - d[0] < DROPS_WINDOW_S:
+            return (f"input rejected persistently: {len(d)} implausible nav/DVL stamps "
+                    f"dropped in {now - d[0]:.0f} s")
+        return None
 
     def _batches(self, released: list[tuple[float, Any, Any]]) -> list[bytes]:
         """Encode (t, ping, soundings or None: no pose, an empty batch keeps the time)."""
@@ -90,6 +157,8 @@ class SoundingsStream:
                 continue      # a replayed batch that was published before the restart
             self.republished += self._replaying
             self.published += len(dep)
+            if len(dep):
+                self._last_sounding, self._quiet_since = t, None
             out.append(payload)
         return out
 
