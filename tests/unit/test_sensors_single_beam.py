@@ -6,6 +6,8 @@ and the mission file → SimParams → the link's dvl message."""
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -158,3 +160,22 @@ def test_the_mission_file_gives_the_sounder_and_its_link_message() -> None:
     assert fields is not None
     d = m.Dvl.decode(m.Dvl(**fields).encode())
     assert d.ranges.shape == (1,) and d.janus_deg == 5.0 and d.azimuths_deg == (90.0,)
+
+
+@pytest.mark.parametrize("line,error", [
+    ('kind = "multibeam"', "[sensor] kind: 'multibeam' is not one of ['dvl4', 'single-beam']"),
+    ("beam_width_deg = 90.0", "[sensor] beam_width_deg: must be <= 60, got 90.0"),
+    ("tilt_deg = -5", "[sensor] tilt_deg: must be >= 0, got -5"),
+    ("rays = 3", "[sensor] rays: unknown key (expected one of ['beam_width_deg', 'kind', "
+                 "'tilt_azimuth_deg', 'tilt_deg'])")])
+def test_a_bad_sensor_table_stops_the_mission_in_one_line(tmp_path, line, error) -> None:
+    text = (REPO / "configs" / "claytor-single-beam.toml").read_text()
+    path = tmp_path / "bad.toml"
+    terrain = REPO / "configs" / "claytor_terrain.npz"
+    path.write_text(text[:text.index("[sensor]")].replace(
+        'terrain = "claytor_terrain.npz"', f'terrain = "{terrain}"') + f"[sensor]\n{line}\n")
+    r = subprocess.run([sys.executable, "-m", "isobath", "mission", "--config", str(path),
+                        "--out", str(tmp_path / "m")], cwd=REPO, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and r.stderr.strip() == f"error: {error}", r.stderr
+    assert not (tmp_path / "m" / "logs").exists()
