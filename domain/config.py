@@ -96,6 +96,12 @@ def latlon(where: str, x: Any) -> tuple[float, float]:
     return lat, lon
 
 
+def choice(where: str, x: Any, choices: tuple[str, ...]) -> str:
+    if x not in choices:
+        raise ConfigError(f"{where}: {x!r} is not one of {list(choices)}")
+    return str(x)
+
+
 def optional(check: Check) -> Check:
     """`check`, or an empty list for "not given" (→ ())."""
     return lambda where, x: () if isinstance(x, (list, tuple)) and not x else check(where, x)
@@ -232,6 +238,12 @@ class VehicleTable(_Table):
         "required ([north, east, heading_deg])")
     speed: float = key(1.6, POSITIVE)
     depth: float = key(2.0, NONNEG)
+    #: "tcp" (proto/LINK.md) or "mavlink" (docs/mavlink.md): the autopilot at `mavlink`
+    #: (pymavlink connection string, e.g. udpin:0.0.0.0:14550 or /dev/ttyUSB0,115200),
+    #: MAVLink system id `mavlink_system`
+    link: str = key("tcp", lambda w, x: choice(w, x, ("tcp", "mavlink")))
+    mavlink: str = key("udpin:127.0.0.1:14550", text)
+    mavlink_system: int = key(1, number(int, ge=1, le=255))
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="where the gateway connects for the vehicle link (default: the "
                         "simulated vehicle, 127.0.0.1:SIM_PORT); e.g. a TCP proxy in front "
                         "of --sim-port, to put link faults in the path")
+    m.add_argument("--link", choices=("tcp", "mavlink"),
+                   help="the vehicle link: tcp (proto/LINK.md, the default) or mavlink (the "
+                        "sim as a MAVSDK autopilot over UDP; sets [vehicle] link; "
+                        "docs/mavlink.md)")
     m.add_argument("--sim-arg", action="append", default=[], metavar="ARG",
                    help="one more argument for the simulated vehicle (python -m sim), e.g. "
                         "--sim-arg=--link-drop=60:5 or --sim-arg=--dvl-fault=stuck (write "

@@ -43,6 +43,8 @@ def resolve_config(args: Any) -> mcfg.MissionConfig:
         over["sim"]["clock"] = args.clock
     if args.terrain:
         over["sim"]["terrain"] = str(Path(args.terrain).resolve())
+    if getattr(args, "link", None):
+        over["vehicle"] = {"link": args.link}
     return mcfg.load(args.config or DEFAULT_CONFIG, over)
 
 
@@ -190,6 +192,11 @@ def run(args: Any) -> int:
         if stale.parent == out and stale.exists():
             print(f"warning: removing {stale} (left by an earlier mission)", file=sys.stderr)
             stale.unlink()
+    mavlink = None
+    if cfg.vehicle.link == "mavlink":   # the sim's MAVSDK sends to the gateway's UDP port
+        port = procs.free_port()
+        cfg, mavlink = (cfg.replace(vehicle={"mavlink": f"udpin:127.0.0.1:{port}"}),
+                        f"udpout://127.0.0.1:{port}")
     cfg_path = out / "mission.toml"
     cfg_path.write_text(mcfg.dumps(cfg))
     router_port = procs.free_port()
@@ -211,7 +218,7 @@ def run(args: Any) -> int:
         try:
             procs.start_stack(ps, cfg_path, router_port=router_port, sim_port=sim_port,
                               out_dir=out, live=live, sim_args=sim_args,
-                              vehicle_link=vehicle_link)
+                              vehicle_link=vehicle_link, mavlink=mavlink)
             print(f"all services up in {time.monotonic() - wall0:.1f} s", file=sys.stderr)
             (out / "pids.json").write_text(json.dumps(ps.pids()))
             restarting: dict[str, float] = {}     # restarted, liveliness not seen yet

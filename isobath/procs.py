@@ -187,11 +187,13 @@ def service_args(config: Path, router: str, extra: list[str] | None = None) -> l
 
 def start_stack(ps: ProcessSet, config: Path, *, router_port: int, sim_port: int,
                 out_dir: Path, live: Liveliness, sim_args: list[str] | None = None,
-                vehicle_link: str | None = None) -> None:
+                vehicle_link: str | None = None, mavlink: str | None = None) -> None:
     """Start router, logger, mapping, navigation, sim, gateway and planner in that order,
     each waited for (READY_S). The sim listens on 127.0.0.1:`sim_port` (with `sim_args`
     added to its command line); the gateway connects to `vehicle_link` (HOST:PORT), by
-    default the sim; the planner's state journal lives in `out_dir` (a restart resumes)."""
+    default the sim; the planner's state journal lives in `out_dir` (a restart resumes).
+    `mavlink`: the sim is the MAVLink vehicle (`python -m sim.mavlink`) sending to that
+    MAVSDK URL (the gateway's [vehicle] mavlink endpoint)."""
     router = f"tcp/127.0.0.1:{router_port}"
     ps.start("router", "common.router", ["--config", str(config), "--listen", router])
     live.wait("router", READY_S, ps)
@@ -199,6 +201,7 @@ def start_stack(ps: ProcessSet, config: Path, *, router_port: int, sim_port: int
         ("logger", "services.logger", ["--out", str(out_dir)], {}),
         ("mapping", "services.mapping", [], {}),
         ("navigation", "services.navigation", [], {}),
+        ("sim", "sim.mavlink", ["--mavlink", mavlink, *(sim_args or [])], {}) if mavlink else
         ("sim", "sim", ["--listen-tcp", f"127.0.0.1:{sim_port}", *(sim_args or [])], {}),
         ("gateway", "services.gateway", ["--vehicle", vehicle_link or f"127.0.0.1:{sim_port}"],
          {}),

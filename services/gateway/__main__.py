@@ -8,6 +8,7 @@ import sys
 from common import bus
 from domain.area import Area
 from services.gateway.core.session import CONTINGENCY_AFTER_S, CONTINGENCY_LEAD_S
+from services.gateway.mavlink import mavlink_node
 from services.gateway.node import GatewayNode
 
 EPILOG = bus.help_epilog(
@@ -19,7 +20,9 @@ EPILOG = bus.help_epilog(
                "rejected with the planner's seq and step, contingency, hold, loiter, "
                "mission_complete)", "auv/V/health/gateway (+ /heartbeat)"],
     serves=["TCP client of the vehicle link (proto/LINK.md) at --vehicle HOST:PORT"],
-    config_keys=["[mission] vehicle", "[sim] clock (until the vehicle's hello says)"],
+    config_keys=["[mission] vehicle", "[sim] clock (until the vehicle's hello says)",
+                 "[vehicle] link = \"mavlink\": the autopilot at [vehicle] mavlink, system "
+                 "mavlink_system; [mission] origin (docs/mavlink.md)"],
 )
 
 
@@ -38,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
                         f"the last segment (default {CONTINGENCY_AFTER_S})")
     args = p.parse_args(argv)
     host, _, port = args.vehicle.rpartition(":")
-    return bus.serve("gateway", args, lambda cfg: GatewayNode(
+    return bus.serve("gateway", args, lambda cfg: mavlink_node(cfg, args)
+                     if cfg.vehicle.link == "mavlink" else GatewayNode(
         cfg.mission.vehicle, Area(cfg.area.polygon), cfg.sim.clock, host or "127.0.0.1",
         int(port), contingency=not args.no_contingency,
         contingency_lead_s=args.contingency_lead, contingency_after_s=args.contingency_after))
