@@ -1,18 +1,14 @@
 """The vehicle link under a network fault, with real processes: router, mapping, navigation,
-sim, gateway and planner (`lawnmower`), a short lockstep mission. A userspace TCP proxy sits
-between gateway and sim; mid-mission it stops forwarding for 10 s, then resets every
-connection (what the sockets held is lost). The vehicle holds (lockstep: its clock stops),
-the link comes back, every DVL ping the sim produced reaches the bus and navigation exactly
-once, and no segment runs twice."""
+sim, gateway and planner (`lawnmower`), a short lockstep mission. A userspace TCP proxy
+(tools/relay.py) sits between gateway and sim; mid-mission it stops forwarding for 10 s,
+then resets every connection (what the sockets held is lost). The vehicle holds (lockstep:
+its clock stops), the link comes back, every DVL ping the sim produced reaches the bus and
+navigation exactly once, and no segment runs twice."""
 
 from __future__ import annotations
 
 import collections
 import queue
-import select
-import socket
-import struct
-import threading
 import time
 
 import msgpack
@@ -20,104 +16,11 @@ import msgpack
 from isobath import procs
 from proto import keys
 from proto import messages as msg
-
-from .conftest import loopback_listener
+from tools.relay import Relay
 
 STEPS = 5
 PAUSE_S = 10.0
-
-
-class PausableProxy:
-    """127.0.0.1:port → 127.0.0.1:upstream. `pause()` stops forwarding (and holds new
-    connections without reaching upstream); `reset()` resets every connection (RST: what
-    the sockets held is lost) and forwards again."""
-
-    def __init__(self, upstream: int) -> None:
-        self.upstream = upstream
-        self.ls = loopback_listener(8, 0.1)
-        self.port = self.ls.getsockname()[1]
-        self.paused = threading.Event()
-        self.stopping = threading.Event()
-        self.lock = threading.Lock()
-        self.socks: list[socket.socket] = []
-        self.accepted = 0
-        self.forwarded = 0
-        threading.Thread(target=self._accept, daemon=True).start()
-
-    def _track(self, s: socket.socket) -> None:
-        with self.lock:
-            self.socks.append(s)
-
-    def _accept(self) -> None:
-        while not self.stopping.is_set():
-            try:
-                down, _ = self.ls.accept()
-            except (TimeoutError, OSError):
-                continue
-            self.accepted += 1
-            self._track(down)
-            threading.Thread(target=self._serve, args=(down,), daemon=True).start()
-
-    def _serve(self, down: socket.socket) -> None:
-        while self.paused.is_set() and not self.stopping.is_set() and down.fileno() >= 0:
-            time.sleep(0.02)       # the far side is unreachable while paused
-        if down.fileno() < 0 or self.stopping.is_set():
-            return
-        try:
-            up = socket.create_connection(("127.0.0.1", self.upstream), timeout=2.0)
-        except OSError:
-            down.close()
-            return
-        self._track(up)
-        for a, b in ((down, up), (up, down)):
-            threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
-
-    def _pump(self, src: socket.socket, dst: socket.socket) -> None:
-        # blocking sockets polled with select: a socket timeout would also apply to the
-        # other direction's sendall on the same socket and tear a slow link down
-        src.settimeout(None)
-        while not self.stopping.is_set():
-            if self.paused.is_set():
-                time.sleep(0.02)
-                continue
-            try:
-                ready, _, _ = select.select([src], [], [], 0.05)
-                if not ready:
-                    continue
-                data = src.recv(65536)
-            except (OSError, ValueError):
-                break
-            if not data:
-                break
-            try:
-                dst.sendall(data)
-                self.forwarded += len(data)
-            except OSError:
-                break
-        for s in (src, dst):
-            try:
-                s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-
-    def pause(self) -> None:
-        self.paused.set()
-
-    def reset(self) -> None:
-        with self.lock:
-            socks, self.socks = self.socks, []
-        for s in socks:
-            try:
-                s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
-                s.close()
-            except OSError:
-                pass
-        self.paused.clear()
-
-    def close(self) -> None:
-        self.stopping.set()
-        self.reset()
-        self.ls.close()
+LEAD_T = 8.0        # the real-time contingency test's --contingency-lead (vehicle s)
 
 
 class Watch:
@@ -191,7 +94,7 @@ def test_link_pause_and_reset_loses_no_sounding_and_runs_no_segment_twice(stack_
     st = stack_factory({"mission": {"steps": STEPS}, "planner": {"kind": "lawnmower"}})
     w = Watch(st)
     sim_port = procs.free_port()
-    proxy = PausableProxy(sim_port)
+    proxy = Relay(sim_port)
     try:
         st.start("mapping")
         st.start("navigation")
@@ -266,9 +169,10 @@ def test_link_pause_and_reset_loses_no_sounding_and_runs_no_segment_twice(stack_
 
 
 def test_silent_planner_contingency_finishes_the_mission(stack_factory):
-    """The planner hangs (SIGSTOP) after step 1 was accepted: at the waypoint the gateway
-    waits `--contingency-after` wall seconds (lockstep), then drives the last plan's
-    remainder as contingency segments to the mission's end. The planner's late segment for
+    """The planner hangs (SIGSTOP) after step 1 was accepted (and before it planned step 3:
+    the mission has 5): at the waypoint the gateway waits `--contingency-after` wall seconds
+    (lockstep), then drives the last plan's remainder, from the first step the planner did
+    not deliver, as contingency segments to the mission's end. The planner's late segment for
     a step the contingency already sent is superseded; no step runs twice; nothing is lost."""
     import signal
 
@@ -287,6 +191,10 @@ def test_silent_planner_contingency_finishes_the_mission(stack_factory):
         planner.popen.send_signal(signal.SIGSTOP)
         try:
             w.until(lambda: w.kinds("contingency"), 60, "the first contingency segment")
+            # what the planner delivered before it froze (on a busy machine the test may
+            # see step 1 accepted only after the planner has already sent step 2): the
+            # contingency starts at the first step it did not deliver
+            delivered = sorted({sg.step for sg in w.planner_segments.values()})
         finally:
             planner.popen.send_signal(signal.SIGCONT)
         w.until(lambda: w.kinds("mission_complete"), 120, "mission_complete")
@@ -294,13 +202,16 @@ def test_silent_planner_contingency_finishes_the_mission(stack_factory):
                 30, "every ping on the bus")
         w.pump(1.0)
 
+        n = len(delivered)
+        assert delivered == list(range(n)) and 2 <= n < STEPS, delivered
         cont = w.kinds("contingency")
-        assert [e.step for e in cont] == [2, 3, 4] and all(e.seq is None for e in cont)
+        assert [e.step for e in cont] == list(range(n, STEPS)), ([e.step for e in cont], n)
+        assert all(e.seq is None for e in cont)
         assert all("contingency" in e.detail for e in cont)
         reached = w.kinds("segment_reached")
         assert [e.step for e in reached] == [0, 1, 2, 3, 4], [(e.seq, e.step) for e in reached]
-        assert [e.seq for e in reached[:2]] == [1, 2]
-        assert all(e.seq is None and "contingency" in e.detail for e in reached[2:])
+        assert [e.seq for e in reached[:n]] == list(range(1, n + 1))
+        assert all(e.seq is None and "contingency" in e.detail for e in reached[n:])
         done = w.kinds("mission_complete")
         assert len(done) == 1 and done[0].step == STEPS - 1
         # whatever the planner planned after it woke up (if it caught up: zenoh may have
@@ -323,9 +234,10 @@ def test_realtime_contingency_is_sent_before_the_vehicle_runs_out(stack_factory)
     """x4 clock, no planner process: the test publishes one epoch and its segment, as a
     planner that then goes silent. The gateway sends each next step of that plan (path
     remainder, then terminal) as a contingency segment ahead of arrival, so the vehicle never
-    holds, and ends the mission on the plan's last step. (The lead is 2 vehicle seconds: at
-    x10 that is 0.2 wall seconds, which a busy machine's scheduling can eat — the suite failed
-    so under load; at x4 it is 0.5 s.)"""
+    holds, and ends the mission on the plan's last step. (The default lead is 2 vehicle
+    seconds: at x10 that is 0.2 wall seconds, at x4 0.5 s, which a busy machine's scheduling
+    can eat — the suite failed so under load, the frame reaching the vehicle after its
+    arrival; here the lead is LEAD_T = 8 vehicle seconds, 2 s of wall time at x4.)"""
     import math
 
     import numpy as np
@@ -337,7 +249,8 @@ def test_realtime_contingency_is_sent_before_the_vehicle_runs_out(stack_factory)
     sim_port = procs.free_port()
     try:
         st.start("sim", "sim", ["--listen-tcp", f"127.0.0.1:{sim_port}"])
-        st.start("gateway", extra=["--vehicle", f"127.0.0.1:{sim_port}"])
+        st.start("gateway", extra=["--vehicle", f"127.0.0.1:{sim_port}",
+                                   "--contingency-lead", str(LEAD_T)])
         w.until(lambda: w.kinds("link_up"), 30, "link_up")
         n0, e0, hdeg = st.cfg["vehicle"]["start"]
         h = math.radians(hdeg)
