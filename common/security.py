@@ -62,9 +62,10 @@ class Role:
 ROLES: dict[str, Role] = {
     "router": Role(),                        # plus forwarding: see `acl()`
     "gateway": Role(publishes=(keys.nav, keys.dvl, keys.vehicle_event)),
-    "navigation": Role(publishes=(keys.soundings,), serves=(keys.soundings_history,)),
+    "navigation": Role(publishes=(keys.soundings, keys.vehicle_event),   # + clock, degraded
+                       serves=(keys.soundings_history,)),
     "mapping": Role(publishes=(keys.map_samples, keys.map_watermark, keys.map_grid,
-                               keys.map_isobath, keys.map_model),
+                               keys.map_isobath, keys.map_model, keys.vehicle_event),
                     serves=(keys.map_predict, keys.map_snapshot)),
     "planner": Role(publishes=(keys.plan_segment, keys.plan_epoch, keys.plan_bound),
                     serves=(keys.plan_records,)),

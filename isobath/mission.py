@@ -282,6 +282,10 @@ def run(args: Any) -> int:
         print(f"warning: services that did not stop cleanly: {json.dumps(bad)}",
               file=sys.stderr)
         return 1
+    if summary["degraded"]:     # docs/design.md §6: the map or plan did not advance
+        print(f"error: the mission's map or plan was degraded: {'; '.join(summary['degraded'])}",
+              file=sys.stderr)
+        return 1
     return 0
 
 

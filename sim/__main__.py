@@ -6,6 +6,7 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 from common import bus
 from domain.area import Area
@@ -37,7 +38,8 @@ EPILOG = bus.help_epilog(
 class SimNode:
     def __init__(self, cfg: MissionConfig, listen: str, dvl_fault: str | None,
                  nav_jump: tuple[float, float, float] | None = None,
-                 link_drops: list[tuple[float, float]] | None = None) -> None:
+                 link_drops: list[tuple[float, float]] | None = None,
+                 timed: list[tuple[float, str, Any]] | None = None) -> None:
         if not cfg.sim.terrain:
             raise ConfigError("[sim] terrain: none given (give --terrain or [sim] terrain)")
         try:
@@ -49,6 +51,8 @@ class SimNode:
             self.model.set_dvl_fault(dvl_fault)
         if nav_jump:
             self.model.set_nav_jump(*nav_jump)
+        for when, what, arg in timed or []:
+            self.model.at(when, what, arg)
         host, _, port = listen.rpartition(":")
         self.server = SimVehicleServer(
             self.model, Area(cfg.area.polygon), vehicle=cfg.mission.vehicle,
@@ -89,12 +93,33 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--link-drop", type=_link_drop, action="append", metavar="T:S",
                    help="fault: at vehicle time T s reset the link (what its socket held is "
                         "lost) and refuse connections for S wall seconds (repeatable)")
+    p.add_argument("--clock-jump", type=_timed("clock", float), action="append", default=[],
+                   metavar="T:S", help="fault: at vehicle time T s the vehicle's clock jumps "
+                   "by S s (e.g. 120:3600, 300:-600; repeatable; T in the unjumped clock)")
+    p.add_argument("--dvl-fault-at", type=_timed("dvl", str), action="append", default=[],
+                   metavar="T:FAULT", help="fault: from vehicle time T s the DVL fault FAULT "
+                   "(off, stuck, garbage, delayed; repeatable)")
     args = p.parse_args(argv)
     over = {k: v for k, v in (("terrain", args.terrain and str(Path(args.terrain).resolve())),
                               ("clock", args.clock)) if v}
     return bus.serve("sim", args, lambda cfg: SimNode(cfg, args.listen_tcp, args.dvl_fault,
-                                                      args.nav_jump, args.link_drop),
+                                                      args.nav_jump, args.link_drop,
+                                                      args.clock_jump + args.dvl_fault_at),
                      overrides={"sim": over})
+
+
+def _timed(what: str, kind: Any) -> Any:
+    """The parser of a timed fault T:ARG (sim/model.py SimModel.at)."""
+    def parse(text: str) -> tuple[float, str, Any]:
+        try:
+            t, arg = text.split(":")
+            if what == "dvl" and arg not in ("off", "stuck", "garbage", "delayed"):
+                raise ValueError
+            return float(t), what, kind(arg)
+        except ValueError:
+            arg = "S" if what == "clock" else "FAULT"
+            raise argparse.ArgumentTypeError(f"expected T:{arg}, got {text!r}") from None
+    return parse
 
 
 def _nav_jump(text: str) -> tuple[float, float, float]:

@@ -44,10 +44,23 @@ class SimModel:
         self.janus = float(self.params.janus_deg)
         self.azimuths = tuple(float(a) for a in self.params.azimuths_deg)
         self._jump: tuple[float, float, float] | None = None
+        #: the vehicle's clock minus physics time (a clock jump moves it); timed faults
+        self.clock_offset = 0.0
+        self._timed: list[tuple[float, str, Any]] = []
 
     @property
     def t(self) -> float:
+        """The vehicle's clock, as it stamps what it reports (physics time + clock_offset)."""
+        return float(self.core.t) + self.clock_offset
+
+    @property
+    def physics_t(self) -> float:
         return float(self.core.t)
+
+    def at(self, when: float, what: str, arg: Any) -> None:
+        """From physics time `when` on: "clock" jumps the vehicle's clock by `arg` s, "dvl"
+        sets DVL fault `arg` (test switches, like set_dvl_fault)."""
+        self._timed = sorted([*self._timed, (float(when), what, arg)], key=lambda x: x[0])
 
     def set_segment(self, start: np.ndarray, end: np.ndarray, speed: float,
                     depth: float) -> None:
@@ -64,6 +77,12 @@ class SimModel:
         """Advance one period; its navs and pings are kept for outputs() (and the last of
         each for nav()/ping())."""
         items = self.core.advance(dt)
+        while self._timed and self._timed[0][0] <= self.core.t:
+            _, what, arg = self._timed.pop(0)
+            if what == "clock":
+                self.clock_offset += float(arg)
+            else:
+                self.set_dvl_fault(arg)
         self._outputs = [x for x in items if not isinstance(x, VehicleEvent)]
         self._nav = next((x for x in reversed(self._outputs) if isinstance(x, NavSolution)),
                          self._nav)
@@ -80,10 +99,12 @@ class SimModel:
         if j is not None and d["t"] >= j[0]:
             d["north"] += j[1]
             d["east"] += j[2]
+        d["t"] += self.clock_offset
         return d
 
     def _ping_dict(self, p: DvlPing) -> dict[str, Any]:
-        return {"t": p.t, "ping": int(p.ping), "ranges": np.asarray(p.ranges, np.float64),
+        return {"t": p.t + self.clock_offset, "ping": int(p.ping),
+                "ranges": np.asarray(p.ranges, np.float64),
                 "valid": np.asarray(p.valid, np.uint8), "janus_deg": self.janus,
                 "azimuths_deg": self.azimuths}
 

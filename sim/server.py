@@ -323,7 +323,7 @@ class SimVehicleServer:
     def run_physics(self) -> None:
         started = False
         wall0 = time.monotonic()
-        t0 = self.model.t
+        t0 = self.model.physics_t     # (the vehicle's clock may jump: sim/model.py)
         while not self._closing.is_set():
             with self._lock:
                 if self.factor is None:
@@ -338,15 +338,15 @@ class SimVehicleServer:
                         # the mission has not begun: the vehicle waits at its start (the
                         # clock starts with the first segment)
                         self._lock.wait(0.05)
-                        wall0, t0 = time.monotonic(), self.model.t
+                        wall0, t0 = time.monotonic(), self.model.physics_t
                         continue
                     started = True
                     self._realtime_supervise()
                 self._advance()
-                if self._link_drops and self.model.t >= self._link_drops[0][0]:
+                if self._link_drops and self.model.physics_t >= self._link_drops[0][0]:
                     self._drop_link(self._link_drops.pop(0)[1])
             if self.factor is not None:
-                delay = wall0 + (self.model.t - t0) / self.factor - time.monotonic()
+                delay = wall0 + (self.model.physics_t - t0) / self.factor - time.monotonic()
                 if delay > 0:
                     self._closing.wait(delay)
 

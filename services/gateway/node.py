@@ -12,6 +12,7 @@ import time
 from typing import Any
 
 from common.bus import Runtime
+from common.timebase import RESYNC, TimeBase
 from domain.area import Area
 from proto import frames as fr
 from proto import keys
@@ -21,6 +22,8 @@ from services.gateway.core.session import LinkSession
 
 #: reconnect back-off (s): doubled after each failed attempt, from the first to the last
 RETRY_FIRST_S, RETRY_LAST_S = 0.05, 2.0
+#: a nav/DVL stamp more than this (vehicle s) after the link's last is held (common.timebase)
+CLOCK_AHEAD_S = 10.0
 
 
 class GatewayNode:
@@ -31,6 +34,9 @@ class GatewayNode:
         self._session = functools.partial(LinkSession, vehicle, area, clock, f"{host}:{port}",
                                           **contingency)
         self._sock: socket.socket | None = None
+        # vehicle → mission time: the bus never sees the vehicle's clock jump (§4.1)
+        self.time = TimeBase(CLOCK_AHEAD_S, None if clock == "lockstep" else
+                             1.0 if clock == "realtime" else float(clock[1:]))
         self._thread: threading.Thread | None = None
         self._closing = threading.Event()
 
@@ -112,13 +118,25 @@ class GatewayNode:
 
     def _on_frames(self, items: list[Message | ProtoError]) -> None:
         for item in items:
-            self.link.on_frame(item, time.monotonic())
+            now = time.monotonic()
+            if isinstance(item, Exception):
+                self.link.on_frame(item, now)
+                continue
+            got = self.time.inbound(item, now, isinstance(item, (fr.NavFrame, fr.DvlFrame)))
+            for t, _, why in got.dropped:
+                self.rt.reject("clock.vehicle_outliers", f"vehicle stamp t={t:.3f}", why)
+            if got.verdict == RESYNC:
+                self.rt.reject("clock.vehicle_resyncs", f"vehicle clock moved {got.moved:+.3f}"
+                               " s", f"mission time runs on (offset {self.time.offset:+.3f} s)",
+                               event="clock")
+            for _, x in got.accepted:
+                self.link.on_frame(x, now)
 
     def _send(self, frame: Message) -> bool:
         if self._sock is None:
             return False
         try:
-            data = fr.encode_frame(frame)
+            data = fr.encode_frame(self.time.outbound(frame))
             self._sock.settimeout(2.0)
             self._sock.sendall(data)
             return True
