@@ -7,6 +7,9 @@
 # and DVL, ...). Each service presents the certificate of its own role. The router is the
 # one endpoint meant to be reached from off the board (ISOBATH_ROUTER_LISTEN, default every
 # interface); services still link to it on loopback (ISOBATH_ROUTER; tcp/ is taken as tls/).
+# The gateway's TCP link to the vehicle computer is mutual TLS with the same CA too
+# (ISOBATH_VEHICLE_TLS over [vehicle] tls; the gateway presents gateway.pem, the vehicle
+# vehicle.pem from /etc/isobath/pki, [vehicle] pki's default).
 #
 #   ISOBATH_PKI   host folder with ca.pem and <role>.pem/.key for the roles the board runs
 #                 (default /etc/isobath/pki; make it with `python -m common.security pki`)
@@ -54,6 +57,7 @@ services:
     environment:
       <<: *field-env
       ISOBATH_ZENOH_IDENTITY: gateway
+      ISOBATH_VEHICLE_TLS: "true"
   planner:
     volumes: *field-volumes
     environment:
@@ -65,3 +69,4 @@ services:
     environment:
       <<: *field-env
       ISOBATH_ZENOH_IDENTITY: sim
+      ISOBATH_VEHICLE_TLS: "true"

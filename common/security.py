@@ -8,7 +8,9 @@ keyed by the neighbour's certificate name, to what it receives. `apply` (the end
 (ca.pem, <role>.pem, <role>.key); ISOBATH_ZENOH_CONFIG names the ACL. `ROLES`, built from
 `proto.keys`, is the one statement of who may publish and serve what: `python -m
 common.security config` renders `configs/zenoh/field.json5` from it and `python -m
-common.security pki DIR` makes a CA and a certificate for every role (openssl).
+common.security pki DIR` makes a CA and a certificate for every role (openssl). The TCP link
+to the vehicle computer (proto/LINK.md) is mutual TLS with the same CA when [vehicle] tls
+is on: `link_context` and `link_wrap`, the gateway and vehicle certificates.
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ import json
 import logging
 import os
 import shutil
+import socket
+import ssl
 import stat
 import subprocess
 import sys
@@ -28,6 +32,7 @@ from typing import Any
 
 import zenoh
 
+from domain.config import ConfigError, VehicleTable
 from proto import keys
 
 log = logging.getLogger("isobath")
@@ -226,6 +231,77 @@ def client_config(connect: list[str], identity: str, pki: str | Path, *,
     return secure(conf, identity, pki)
 
 
+# -- the vehicle link (proto/LINK.md "Authentication") ------------------------------------
+ENV_VEHICLE_TLS = "ISOBATH_VEHICLE_TLS"
+#: the link's two ends: the role whose certificate an end presents -> the peer's role
+LINK_PEER = {"gateway": "vehicle", "vehicle": "gateway"}
+#: the certificates `make_pki` issues by default: every role of the ACL and of the link
+PKI_ROLES = list(dict.fromkeys([*ROLES, *LINK_PEER]))
+
+
+def link_overrides() -> dict[str, dict[str, Any]]:
+    """ISOBATH_VEHICLE_TLS=true|false (the field configuration) over [vehicle] tls."""
+    v = os.environ.get(ENV_VEHICLE_TLS, "").strip()
+    word = {"1": True, "true": True, "0": False, "false": False}.get(v.lower(), v)
+    return {"vehicle": {"tls": word}} if v else {}
+
+
+class _LinkSocket(ssl.SSLSocket):
+    """An end of the link read by one thread while another writes or hangs up: shutdown()
+    keeps the TLS object (the stdlib's drops it), and a read or write that loses the race
+    with close() fails as the OSError a plain socket's would, not a ValueError."""
+
+    def shutdown(self, how: int) -> None:
+        socket.socket.shutdown(self, how)
+
+    def recv(self, bufsize: int, flags: int = 0) -> bytes:
+        try:
+            return super().recv(bufsize, flags)
+        except (ValueError, AttributeError) as e:
+            raise OSError(f"link closed: {e}") from None
+
+    def sendall(self, data: Any, flags: int = 0) -> None:
+        try:
+            super().sendall(data, flags)
+        except (ValueError, AttributeError) as e:
+            raise OSError(f"link closed: {e}") from None
+
+
+def link_context(vehicle: VehicleTable, role: str) -> ssl.SSLContext | None:
+    """The TLS of the link's `role` end ("gateway" or "vehicle"), None for plain TCP
+    ([vehicle] tls false): TLS 1.3 only, `role`.pem/.key presented, only ca.pem of
+    [vehicle] pki trusted, the peer's certificate required (`link_wrap` checks its name)."""
+    if not vehicle.tls:
+        return None
+    d = Path(vehicle.pki)
+    ca, cert, key = d / f"{CA_NAME}.pem", d / f"{role}.pem", d / f"{role}.key"
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER if role == "vehicle"
+                         else ssl.PROTOCOL_TLS_CLIENT)
+    ctx.minimum_version = ssl.TLSVersion.TLSv1_3
+    ctx.check_hostname = False    # the peer is its role (certificate name), not an address
+    ctx.verify_mode = ssl.CERT_REQUIRED
+    ctx.sslsocket_class = _LinkSocket
+    try:
+        ctx.load_verify_locations(ca)
+        ctx.load_cert_chain(cert, key)
+    except (OSError, ssl.SSLError) as e:
+        raise ConfigError(f"[vehicle] pki: the {role} needs {ca}, {cert} and {key} "
+                          f"(`python -m common.security pki DIR`): {e}") from None
+    return ctx
+
+
+def link_wrap(ctx: ssl.SSLContext, sock: socket.socket, role: str) -> ssl.SSLSocket:
+    """TLS on a connected socket (its timeout bounds the handshake): the peer must present
+    a certificate of the CA named for the other end's role. Raises ssl.SSLError (the socket
+    closed) naming what was wrong."""
+    s = ctx.wrap_socket(sock, server_side=role == "vehicle")
+    name = dict(rdn[0] for rdn in s.getpeercert().get("subject", ())).get("commonName")
+    if name != LINK_PEER[role]:
+        s.close()
+        raise ssl.SSLError(f"peer certificate is {name!r}, not {LINK_PEER[role]!r}")
+    return s
+
+
 # -- a PKI for one vehicle (openssl) ----------------------------------------------------
 def _openssl(*args: str) -> None:
     exe = shutil.which("openssl")
@@ -248,7 +324,8 @@ def make_pki(out: str | Path, roles: list[str] | None = None, *, days: int = 365
              force: bool = False) -> list[Path]:
     """A CA (reused if `ca_dir`/ca.key exists) and, for each role, `<role>.pem` (CN=role,
     SAN 127.0.0.1 and localhost plus `sans[role]`, e.g. the router's shore address) and
-    `<role>.key` (P-256, mode 600), signed by it. Returns the files written."""
+    `<role>.key` (P-256, mode 600), signed by it; by default every role of the ACL and
+    of the vehicle link. Returns the files written."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cad = Path(ca_dir) if ca_dir else out / "ca-private"
@@ -264,7 +341,7 @@ def make_pki(out: str | Path, roles: list[str] | None = None, *, days: int = 365
                  "-subj", "/CN=isobath-ca", "-addext", "basicConstraints=critical,CA:TRUE",
                  "-addext", "keyUsage=critical,keyCertSign,cRLSign", "-out", str(ca_pem))
         written.append(ca_pem)
-    for role in roles or list(ROLES):
+    for role in roles or PKI_ROLES:
         if not role or any(c in role for c in "/\\ ,=\"'"):
             raise SecurityError(f"bad role name {role!r}")
         key, pem = out / f"{role}.key", out / f"{role}.pem"
@@ -299,8 +376,9 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--out", help="write to this file instead of stdout")
     k = sub.add_parser("pki", help="make a CA and a certificate + key per role (openssl)")
     k.add_argument("dir", help="output directory (ca.pem, <role>.pem, <role>.key)")
-    k.add_argument("--roles", default=",".join(ROLES),
-                   help="comma-separated roles (default: every role of the ACL)")
+    k.add_argument("--roles", default=",".join(PKI_ROLES),
+                   help="comma-separated roles (default: every role of the ACL, and "
+                        "vehicle for the vehicle link)")
     k.add_argument("--router-san", action="append", default=[],
                    help="extra subjectAltName of the router's certificate, the address "
                         "shore connects to, e.g. IP:192.168.1.20 or DNS:auv690.local "

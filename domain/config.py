@@ -96,6 +96,12 @@ def latlon(where: str, x: Any) -> tuple[float, float]:
     return lat, lon
 
 
+def flag(where: str, x: Any) -> bool:
+    if not isinstance(x, bool):
+        raise ConfigError(f"{where}: expected true or false, got {x!r}")
+    return x
+
+
 def choice(where: str, x: Any, choices: tuple[str, ...]) -> str:
     if x not in choices:
         raise ConfigError(f"{where}: {x!r} is not one of {list(choices)}")
@@ -238,6 +244,10 @@ class VehicleTable(_Table):
         "required ([north, east, heading_deg])")
     speed: float = key(1.6, POSITIVE)
     depth: float = key(2.0, NONNEG)
+    #: the TCP link to the vehicle computer: mutual TLS with the mission's CA, `pki` holding
+    #: ca.pem and gateway.pem/.key or vehicle.pem/.key (docs/security.md); false: plain TCP
+    tls: bool = key(False, flag)
+    pki: str = key("/etc/isobath/pki", text)
     #: "tcp" (proto/LINK.md) or "mavlink" (docs/mavlink.md): the autopilot at `mavlink`
     #: (pymavlink connection string, e.g. udpin:0.0.0.0:14550 or /dev/ttyUSB0,115200),
     #: MAVLink system id `mavlink_system`

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from common import bus
+from common import bus, security
 from domain.area import Area
 from domain.config import ConfigError, MissionConfig
 from sim.model import SimModel
@@ -25,10 +25,13 @@ EPILOG = bus.help_epilog(
     serves=["the vehicle link on --listen-tcp HOST:PORT (default 127.0.0.1:5760)"],
     config_keys=["[sim] terrain, clock, dvl_rate, janus_deg, azimuths_deg, max_range, seed, "
                  "range_noise, nav_drift, heading_noise_deg, attitude_deg, dropout_prob",
-                 "[vehicle] start, speed, depth", "[area] polygon (the vehicle's geofence)",
+                 "[vehicle] start, speed, depth; tls, pki (the link: mutual TLS, the "
+                 "vehicle certificate; env ISOBATH_VEHICLE_TLS)",
+                 "[area] polygon (the vehicle's geofence)",
                  "[sensor] kind, beam_width_deg, tilt_deg, tilt_azimuth_deg (the sounder)",
                  "heartbeat counters: pings (DVL pings produced), lseq, lseq_acked, retained, "
-                 "retained_dropped, frames_resent, connects, holds, loiters, link_drops; "
+                 "retained_dropped, frames_resent, connects, holds, loiters, link_drops, "
+                 "link_refused (not an authenticated gateway); "
                  "measured from the first segment to the final one (longest, ms): "
                  "idle_max_wall_ms, idle_max_vehicle_ms (no segment to drive), "
                  "clock_stop_max_ms (lockstep clock standing still), gateway_silent_max_ms"],
@@ -57,7 +60,8 @@ class SimNode:
         self.server = SimVehicleServer(
             self.model, Area(cfg.area.polygon), vehicle=cfg.mission.vehicle,
             clock_factor=cfg.sim.clock_factor, dvl_rate=cfg.sim.dvl_rate,
-            host=host or "127.0.0.1", port=int(port), link_drops=link_drops)
+            host=host or "127.0.0.1", port=int(port), link_drops=link_drops,
+            tls=security.link_context(cfg.vehicle, "vehicle"))
 
     @property
     def counters(self) -> dict[str, int]:
@@ -105,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     return bus.serve("sim", args, lambda cfg: SimNode(cfg, args.listen_tcp, args.dvl_fault,
                                                       args.nav_jump, args.link_drop,
                                                       args.clock_jump + args.dvl_fault_at),
-                     overrides={"sim": over})
+                     overrides={"sim": over, **security.link_overrides()})
 
 
 def _timed(what: str, kind: Any) -> Any:

@@ -15,12 +15,14 @@ import collections
 import logging
 import os
 import socket
+import ssl
 import threading
 import time
 from typing import Any
 
 import numpy as np
 
+from common import security
 from domain.area import Area
 from proto import frames as fr
 from proto.schema import Message
@@ -37,8 +39,11 @@ class SimVehicleServer:
 
     def __init__(self, model: Any, area: Area, *, vehicle: str, clock_factor: float | None,
                  dvl_rate: float, host: str, port: int,
-                 link_drops: list[tuple[float, float]] | None = None) -> None:
+                 link_drops: list[tuple[float, float]] | None = None,
+                 tls: ssl.SSLContext | None = None) -> None:
+        """`tls`: accept only a gateway with the mission CA's gateway certificate."""
         self.model = model
+        self.tls = tls
         self.area = area
         self.vehicle = vehicle
         self.factor = clock_factor
@@ -142,7 +147,8 @@ class SimVehicleServer:
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
-        log.info("vehicle link listening on %s:%d (boot %d)", self.host, self.port, self.boot)
+        log.info("vehicle link listening on %s:%d (boot %d, %s)", self.host, self.port,
+                 self.boot, "TLS" if self.tls else "plain TCP")
 
     def close(self) -> None:
         self._closing.set()
@@ -192,6 +198,15 @@ class SimVehicleServer:
                 self.counters["connects_refused"] += 1
                 conn.close()
                 continue
+            if self.tls is not None:
+                try:
+                    conn.settimeout(5.0)
+                    conn = security.link_wrap(self.tls, conn, "vehicle")
+                except OSError as e:   # no link: nothing it sent is read
+                    self.counters["link_refused"] += 1
+                    log.warning("vehicle link: refused %s:%d (not an authenticated "
+                                "gateway): %s", *addr[:2], e)
+                    continue
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             with self._lock:
                 self._conn = conn

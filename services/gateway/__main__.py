@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import sys
 
-from common import bus
+from common import bus, security
 from domain.area import Area
 from services.gateway.core.session import CONTINGENCY_AFTER_S, CONTINGENCY_LEAD_S
 from services.gateway.mavlink import mavlink_node
@@ -21,6 +21,8 @@ EPILOG = bus.help_epilog(
                "mission_complete)", "auv/V/health/gateway (+ /heartbeat)"],
     serves=["TCP client of the vehicle link (proto/LINK.md) at --vehicle HOST:PORT"],
     config_keys=["[mission] vehicle", "[sim] clock (until the vehicle's hello says)",
+                 "[vehicle] tls, pki (the link: mutual TLS, the gateway certificate; env "
+                 "ISOBATH_VEHICLE_TLS)",
                  "[vehicle] link = \"mavlink\": the autopilot at [vehicle] mavlink, system "
                  "mavlink_system; [mission] origin (docs/mavlink.md)"],
 )
@@ -44,8 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     return bus.serve("gateway", args, lambda cfg: mavlink_node(cfg, args)
                      if cfg.vehicle.link == "mavlink" else GatewayNode(
         cfg.mission.vehicle, Area(cfg.area.polygon), cfg.sim.clock, host or "127.0.0.1",
-        int(port), contingency=not args.no_contingency,
-        contingency_lead_s=args.contingency_lead, contingency_after_s=args.contingency_after))
+        int(port), security.link_context(cfg.vehicle, "gateway"),
+        contingency=not args.no_contingency, contingency_lead_s=args.contingency_lead,
+        contingency_after_s=args.contingency_after), overrides=security.link_overrides())
 
 
 if __name__ == "__main__":

@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import functools
 import socket
+import ssl
 import threading
 import time
 from typing import Any
 
+from common import security
 from common.bus import Runtime
 from common.timebase import RESYNC, TimeBase
 from domain.area import Area
@@ -28,9 +30,10 @@ CLOCK_AHEAD_S = 10.0
 
 class GatewayNode:
     def __init__(self, vehicle: str, area: Area, clock: str, host: str, port: int,
-                 **contingency: Any) -> None:
-        """`contingency`: LinkSession's contingency settings."""
-        self.vehicle, self.host, self.port = vehicle, host, port
+                 tls: ssl.SSLContext | None = None, **contingency: Any) -> None:
+        """`tls`: the link is TLS, the vehicle must present the mission CA's vehicle
+        certificate; `contingency`: LinkSession's contingency settings."""
+        self.vehicle, self.host, self.port, self.tls = vehicle, host, port, tls
         self._session = functools.partial(LinkSession, vehicle, area, clock, f"{host}:{port}",
                                           **contingency)
         self._sock: socket.socket | None = None
@@ -85,7 +88,12 @@ class GatewayNode:
         backoff = RETRY_FIRST_S
         while not self._closing.is_set():
             try:
-                got = self._connection(socket.create_connection((self.host, self.port), 2.0))
+                s = socket.create_connection((self.host, self.port), 2.0)
+                got = self._connection(s if self.tls is None
+                                       else security.link_wrap(self.tls, s, "gateway"))
+            except ssl.SSLError as e:
+                self.rt.call_soon(self.rt.reject, "link_refused", "vehicle link TLS", e)
+                got = False
             except OSError:
                 got = False
             # a connection that closed before saying anything counts as a failed attempt
