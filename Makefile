@@ -10,7 +10,7 @@ CLOCK   ?= lockstep
 OUT     ?=
 
 .PHONY: setup mission test unit contract integration bench lint terrain clean help \
-	docker-setup base-image image compose-test soak hog
+	docker-setup base-image image compose-test soak hog iproute2
 
 help:
 	@echo "make mission   set up and run a simulated mission (PLANNER=$(PLANNER) STEPS=$(STEPS) SEED=$(SEED) CLOCK=$(CLOCK))"
@@ -35,14 +35,20 @@ $(CHROMIUM):
 	@[ "$$(id -u)" = 0 ] || { echo "error: $(CHROMIUM) is missing; as root: apt-get install -y chromium" >&2; exit 1; }
 	apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium
 
-setup: $(STAMP) $(CHROMIUM)
+# the network-namespace test (tests/integration/test_netns.py) needs ip and tc: installed
+# when missing and root (CI); a non-root run without them skips that test, saying why
+iproute2:
+	@command -v ip >/dev/null && command -v tc >/dev/null || [ "$$(id -u)" != 0 ] || \
+	  { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q iproute2; }
+
+setup: $(STAMP) $(CHROMIUM) iproute2
 
 mission: $(STAMP)
 	$(VENV)/bin/isobath mission --planner $(PLANNER) --steps $(STEPS) --seed $(SEED) --clock $(CLOCK) $(if $(OUT),--out $(OUT),)
 
 # two workers (pytest-xdist), a test file at a time each: the integration tests mostly wait
 # on their processes, and a file's tests may share one stack or mission (module fixtures)
-test: $(STAMP) $(CHROMIUM)
+test: $(STAMP) $(CHROMIUM) iproute2
 	$(VPY) -m pytest -q -n 2 --dist loadfile tests
 
 unit: $(STAMP)
@@ -51,7 +57,7 @@ unit: $(STAMP)
 contract: $(STAMP)
 	$(VPY) -m pytest -q tests/contract
 
-integration: $(STAMP) $(CHROMIUM)
+integration: $(STAMP) $(CHROMIUM) iproute2
 	$(VPY) -m pytest -q tests/integration
 
 bench: $(STAMP)
