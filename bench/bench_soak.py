@@ -148,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"soak: {' '.join(cmd[1:])}\n  faults {sorted(kinds)} every {lo:g}-{hi:g} s, seed "
           f"{a.seed}{f', sparing {sorted(spare)}' if spare else ''}", flush=True)
     t0 = time.monotonic()
+    # a SIGTERM to the soak stops the mission too (the finally below)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))
     mission = subprocess.Popen(cmd, cwd=REPO, stderr=subprocess.PIPE, text=True)
     tail: list[str] = []
 
@@ -188,7 +190,6 @@ def main(argv: list[str] | None = None) -> int:
                 faults.append((now, what))
                 print(f"[{now:7.1f} s] fault {len(faults)}: {what}", flush=True)
                 next_fault = time.monotonic() - t0 + rng.uniform(lo, hi)
-        mission.wait()
     finally:
         if mission.poll() is None:
             mission.send_signal(signal.SIGTERM)
@@ -215,13 +216,14 @@ def report(out: Path, cfg: mcfg.MissionConfig, rc: int, bus: accounting.BusWatch
     print(f"\n=== soak: {len(faults)} faults in {wall:.0f} s, mission exit {rc} ===")
     log = accounting.read_bus_log(out)
     events = [m for _, m in log.get(keys.vehicle_event(cfg.mission.vehicle), [])]
-    batches = accounting.logged_batches(out, cfg.mission.vehicle)
+    batches, dvl = accounting.logged_pings(out, cfg.mission.vehicle)
     live = len(bus.batches) if bus else 0
     sim = bus.sim if bus else {}
     if bus is not None:
         with bus.lock:
             for k, b in bus.batches.items():
                 batches.setdefault(k, b)
+            dvl |= bus.dvl
             events += bus.events
         bus.close()
     hb = log.get(keys.heartbeat("sim", cfg.mission.vehicle), [])
@@ -237,7 +239,7 @@ def report(out: Path, cfg: mcfg.MissionConfig, rc: int, bus: accounting.BusWatch
                 "samples": s["samples"], "soundings": s["soundings"]}
     check("mission complete", summary)
     check(f"every published sounding batch accounted for ({live} seen live, the rest from "
-          f"log.mcap)", lambda: accounting.check_soundings(out, cfg, batches,
+          f"log.mcap)", lambda: accounting.check_soundings(out, cfg, batches, dvl,
                                                             int(sim.get("pings", 0))))
     check("every step driven once", lambda: accounting.check_steps(events, cfg.mission.steps))
 

@@ -27,6 +27,9 @@ REPO = Path(__file__).resolve().parent.parent
 #: the planner's state journal (services/planner/node.py reads it)
 PLANNER_STATE_ENV = "ISOBATH_PLANNER_STATE"
 READY_S = 60.0  # start_stack: a service's liveliness token must be up within this (wall)
+# a SIGTERMed service must have exited within this (wall), else SIGKILL (a clean stop takes
+# well under a second at rest, 5+ s on a machine loaded ~10x its cores)
+STOP_S = 20.0
 
 
 def free_port() -> int:
@@ -108,7 +111,7 @@ class ProcessSet:
     def dead(self) -> list[Proc]:
         return [p for p in self.procs.values() if not p.alive()]
 
-    def stop(self, name: str, timeout: float = 5.0) -> tuple[int | None, float]:
+    def stop(self, name: str, timeout: float = STOP_S) -> tuple[int | None, float]:
         """SIGTERM one process; returns (exit code, seconds it took). SIGKILL on timeout."""
         proc = self.procs[name]
         t0 = time.monotonic()
@@ -127,7 +130,7 @@ class ProcessSet:
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
         self.procs[name].popen.send_signal(sig)
 
-    def stop_all(self, order: list[str], timeout: float = 5.0
+    def stop_all(self, order: list[str], timeout: float = STOP_S
                  ) -> dict[str, tuple[int | None, float]]:
         """Stop the started ones of `order`, in that order."""
         return {n: self.stop(n, timeout) for n in order if n in self.procs}

@@ -1,8 +1,8 @@
 """What a mission folder says happened, recounted from what the vehicle produced: the soak
 (`bench/bench_soak.py`) and the real-time fault tests use it.
 
-- the soundings batches (one per DVL ping) from `log.mcap`, plus any a live subscriber saw
-  (a killed logger leaves a hole in the log);
+- the DVL pings the gateway published and their soundings batches (one per ping) from
+  `log.mcap`, plus any a live subscriber saw (a killed logger leaves a hole in the log);
 - the retained samples those batches give, recomputed from scratch by the retention rule in
   ping order (a fresh `MappingCore`), compared with the mapping service's own set
   (`samples.npz`): a batch lost, ingested twice or out of order shifts the seqs or points;
@@ -37,26 +37,34 @@ def read_bus_log(out: Path) -> dict[str, list[tuple[int, dict[str, Any]]]]:
     return by_key
 
 
-def logged_batches(out: Path, vehicle: str) -> dict[int, msg.Soundings]:
-    """ping -> its soundings batch, from the mission's log (each ping once)."""
+def logged_pings(out: Path, vehicle: str) -> tuple[dict[int, msg.Soundings], set[int]]:
+    """From the mission's log: ping -> its soundings batch (each ping once), and the pings
+    of the DVL messages the gateway published (what the vehicle delivered)."""
     got: dict[int, msg.Soundings] = {}
+    dvl: set[int] = set()
     for key, payload, _, _ in read_log(out):
         if key == keys.soundings(vehicle):
             s = msg.Soundings.decode(payload)
             if s.ping >= 0:
                 got.setdefault(s.ping, s)
-    return got
+        elif key == keys.dvl(vehicle):
+            dvl.add(int(msgpack.unpackb(payload)["ping"]))
+    return got, dvl
 
 
 def check_soundings(out: Path, cfg: mcfg.MissionConfig, batches: dict[int, msg.Soundings],
-                    sim_pings: int) -> dict[str, Any]:
-    """Every ping the vehicle produced (`sim_pings`, its own counter) has its batch, and the
-    mapping service's retained samples equal the retention rule over those batches. Returns
-    the figures; raises AssertionError naming what is missing or different."""
-    pings = sorted(batches)
-    missing = sorted(set(range(sim_pings)) - set(pings))
-    assert not missing, f"{len(missing)} of {sim_pings} pings without a batch: {missing[:10]}"
-    assert pings == list(range(len(pings))), "batches beyond a missing ping"
+                    dvl: set[int], sim_pings: int) -> dict[str, Any]:
+    """Every DVL ping the gateway published (`dvl`) has its soundings batch, and they are
+    the vehicle's pings from the first on, none skipped; the mapping service's retained
+    samples equal the retention rule over those batches. `sim_pings`: the vehicle's own
+    count, for the figures (it also counts the pings made after the gateway stopped).
+    Returns the figures; raises AssertionError naming what is missing or different."""
+    assert dvl, "no DVL ping on the bus"
+    assert sorted(dvl) == list(range(len(dvl))), \
+        f"DVL pings skipped: {sorted(set(range(max(dvl))) - dvl)[:10]}"
+    missing = sorted(dvl - set(batches))
+    assert not missing, f"{len(missing)} of {len(dvl)} pings without a batch: {missing[:10]}"
+    pings = sorted(p for p in batches if p in dvl)
     got = np.load(out / "samples.npz")
     n = len(got["seqs"])
     core = make_core(cfg)
@@ -74,7 +82,7 @@ def check_soundings(out: Path, cfg: mcfg.MissionConfig, batches: dict[int, msg.S
     np.testing.assert_array_equal(np.asarray(seqs[:n]), got["seqs"])
     np.testing.assert_array_equal(np.asarray(pts[:n]), got["points"])
     np.testing.assert_array_equal(np.asarray(deps[:n]), got["depths"])
-    return {"pings": sim_pings, "batches": len(pings), "samples": n,
+    return {"sim_pings": sim_pings, "pings": len(dvl), "batches": len(pings), "samples": n,
             "soundings": int(sum(len(batches[p].depths) for p in pings))}
 
 
@@ -117,18 +125,24 @@ class BusWatch:
     def __init__(self, router: str, vehicle: str) -> None:
         self.lock = threading.Lock()
         self.batches: dict[int, msg.Soundings] = {}
+        self.dvl: set[int] = set()
         self.events: list[dict] = []
         self.sim: dict[str, int] = {}
         self.session = zenoh.open(procs.client_config(router))
         self.subs = [self.session.declare_subscriber(k, cb) for k, cb in (
             (keys.soundings(vehicle), self._sound), (keys.vehicle_event(vehicle), self._event),
-            (keys.heartbeat("sim", vehicle), self._sim))]
+            (keys.heartbeat("sim", vehicle), self._sim), (keys.dvl(vehicle), self._dvl))]
 
     def _sound(self, s: zenoh.Sample) -> None:
         b = msg.Soundings.decode(s.payload.to_bytes())
         with self.lock:
             if b.ping >= 0:
                 self.batches.setdefault(b.ping, b)
+
+    def _dvl(self, s: zenoh.Sample) -> None:
+        p = int(msgpack.unpackb(s.payload.to_bytes())["ping"])
+        with self.lock:
+            self.dvl.add(p)
 
     def _event(self, s: zenoh.Sample) -> None:
         with self.lock:
@@ -142,6 +156,9 @@ class BusWatch:
             return len(arrivals_by_step(self.events))
 
     def close(self) -> None:
-        for s in self.subs:
+        """Idempotent: an open session would keep the interpreter from exiting."""
+        subs, self.subs = self.subs, []
+        for s in subs:
             s.undeclare()
-        self.session.close()
+        if subs:
+            self.session.close()

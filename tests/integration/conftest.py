@@ -68,7 +68,7 @@ class Stack:
         self._subs = getattr(self, "_subs", []) + [sub]
         return q
 
-    def stop(self, name: str, timeout: float = 5.0) -> tuple[int | None, float]:
+    def stop(self, name: str, timeout: float = procs.STOP_S) -> tuple[int | None, float]:
         return self.ps.stop(name, timeout)
 
     def close(self) -> dict:
@@ -115,12 +115,16 @@ def pytest_runtest_makereport(item, call):
     setattr(item, "rep_" + rep.when, rep)
 
 
+#: a test mission's own time limit (`isobath mission --timeout`, wall s): generous, because
+#: a loaded machine stretches everything (an 8-step mission: ~1 min at rest, 4+ at 10x load);
+#: the mission's progress, not this, is what the tests assert
+MISSION_WALL_S = 900.0
 #: the fault-free lockstep mission several modules share (`clean_run`)
 CLEAN_ARGS = ["--planner", "lawnmower", "--steps", "8", "--seed", "4"]
 
 
 def mission_popen(out: Path, *extra: str, args: list[str] = CLEAN_ARGS,
-                  timeout_s: float = 300) -> subprocess.Popen[str]:
+                  timeout_s: float = MISSION_WALL_S) -> subprocess.Popen[str]:
     """`isobath mission ARGS --out OUT EXTRA` as a process (text pipes)."""
     return subprocess.Popen([sys.executable, "-m", "isobath", "mission", *args, "--out",
                              str(out), "--timeout", str(timeout_s), *extra], cwd=REPO,
@@ -154,7 +158,7 @@ def clean_run(tmp_path_factory) -> CleanRun:
             t0 = time.monotonic()
             p = mission_popen(base / "mission")
             try:
-                _, err = p.communicate(timeout=400)
+                _, err = p.communicate(timeout=MISSION_WALL_S + 100)
             finally:
                 if p.poll() is None:
                     p.kill()

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from .conftest import mission_popen
+from .conftest import MISSION_WALL_S, mission_popen
 
 
 def wait_for(pred, timeout, what):
@@ -29,9 +29,9 @@ def test_kill_mapping_mid_mission_loses_nothing(tmp_path, clean_run):
     pids = crash / "pids.json"
     # mid-stream: once the journal holds a few batches with samples
     wait_for(lambda: journal.exists() and journal.stat().st_size > 20_000 and pids.exists(),
-             240, "mapping to have ingested data")
+             MISSION_WALL_S, "mapping to have ingested data")
     os.kill(json.loads(pids.read_text())["mapping"], signal.SIGKILL)
-    _, err = p.communicate(timeout=400)
+    _, err = p.communicate(timeout=MISSION_WALL_S + 100)
     assert p.returncode == 0, err[-3000:]
     assert "mapping died" in err
 

@@ -34,19 +34,17 @@ import struct
 import subprocess
 import threading
 import time
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import numpy as np
 import pytest
 
 from isobath import procs
 from proto import frames as fr
-from services.logger.core.recorder import read_log
+from tools.accounting import read_bus_log
 
-from .conftest import CLEAN_ARGS, loopback_listener, mission_popen
+from .conftest import CLEAN_ARGS, MISSION_WALL_S, loopback_listener, mission_popen
 
 STEPS = 8
 SEED = 4
@@ -79,7 +77,7 @@ RESULTS: list[dict[str, Any]] = []
 
 
 def mission(out: Path, extra: list[str] | None = None) -> subprocess.Popen[str]:
-    return mission_popen(out, *(extra or []), timeout_s=200)
+    return mission_popen(out, *(extra or []))
 
 
 class LinkProxy:
@@ -95,9 +93,13 @@ class LinkProxy:
     Sockets are blocking with `select` for readiness, so a slow reader never times a send
     out (that would be a fault the test did not mean)."""
 
-    def __init__(self, upstream: int, action: str, at_t: float, pause_s: float = 0.0) -> None:
+    def __init__(self, upstream: int, action: str, at_t: float | None, pause_s: float = 0.0,
+                 after_seq: int | None = None, lead_t: float = 0.0) -> None:
+        """`at_t` None: the trigger time is `lead_t` after the vehicle reports reaching the
+        end of planner segment `after_seq` (a real-time clock: the times are not known)."""
         assert action in ("pause", "reset")
         self.upstream, self.action, self.at_t, self.pause_s = upstream, action, at_t, pause_s
+        self.after_seq, self.lead_t = after_seq, lead_t
         self.ls = loopback_listener(8, 0.1)
         self.port = self.ls.getsockname()[1]
         self.lock = threading.Lock()
@@ -182,7 +184,10 @@ class LinkProxy:
 
     def _trigger(self, decoder: fr.FrameDecoder, data: bytes) -> bool:
         for item in decoder.feed(data):
-            if isinstance(item, fr.NavFrame) and item.t >= self.at_t:
+            if (self.at_t is None and isinstance(item, fr.SegmentReached)
+                    and item.seq == fr.link_seq(self.after_seq or 0)):
+                self.at_t = item.t + self.lead_t
+            if isinstance(item, fr.NavFrame) and self.at_t is not None and item.t >= self.at_t:
                 with self.lock:
                     if self.fired_t is not None:
                         return False
@@ -218,14 +223,6 @@ def wait_for(pred, timeout: float, what: str) -> None:
     while not pred():
         assert time.monotonic() < deadline, f"timed out waiting for {what}"
         time.sleep(0.02)   # polling files the mission writes, not a readiness sleep
-
-
-def read_bus_log(out: Path) -> dict[str, list[tuple[int, dict[str, Any]]]]:
-    """key -> [(receive wall time ns, decoded message)] from the mission's MCAP files."""
-    by_key: dict[str, list[tuple[int, dict[str, Any]]]] = defaultdict(list)
-    for key, payload, log_ns, _ in read_log(out):
-        by_key[key].append((log_ns, msgpack.unpackb(payload, raw=False)))
-    return by_key
 
 
 def heartbeats(log: dict, service: str) -> list[tuple[int, dict[str, Any]]]:
@@ -432,13 +429,14 @@ def fmt(d: dict[str, Any], names: list[str]) -> str:
     return ", ".join(f"{n}={d[n]}" for n in names if d.get(n))
 
 
-def inject_process_fault(out: Path, service: str, how: str) -> tuple[str, int]:
-    """Wait for epoch TRIGGER_EPOCH, then kill -9 or SIGSTOP/SIGCONT the service(s).
-    Returns what was done and when (wall ns)."""
+def inject_process_fault(out: Path, service: str, how: str,
+                         stop_s: float = STOP_S) -> tuple[str, int]:
+    """Wait for epoch TRIGGER_EPOCH, then kill -9 or SIGSTOP/SIGCONT (`stop_s`) the
+    service(s). Returns what was done and when (wall ns)."""
     pids_file, planner_log = out / "pids.json", out / "logs" / "planner.log"
     wait_for(lambda: pids_file.exists() and planner_log.exists()
              and f"epoch {TRIGGER_EPOCH}:" in planner_log.read_text(errors="replace"),
-             120, f"epoch {TRIGGER_EPOCH}")
+             MISSION_WALL_S, f"epoch {TRIGGER_EPOCH}")
     pids = json.loads(pids_file.read_text())
     pid = pids[service.split(",")[0]]
     t_fault_ns = time.time_ns()
@@ -448,12 +446,13 @@ def inject_process_fault(out: Path, service: str, how: str) -> tuple[str, int]:
         return (f"kill -9 {' and '.join(service.split(','))} after epoch {TRIGGER_EPOCH}",
                 t_fault_ns)
     os.kill(pid, signal.SIGSTOP)
-    time.sleep(STOP_S)           # the fault itself: frozen this long
+    time.sleep(stop_s)           # the fault itself: frozen this long
     os.kill(pid, signal.SIGCONT)
-    return f"SIGSTOP {service} {STOP_S:.0f} s after epoch {TRIGGER_EPOCH}, SIGCONT", t_fault_ns
+    return f"SIGSTOP {service} {stop_s:g} s after epoch {TRIGGER_EPOCH}, SIGCONT", t_fault_ns
 
 
-def check_link_fault(log: dict, how: str, proxy: LinkProxy | None, at_t: float) -> list[str]:
+def check_link_fault(log: dict, how: str, proxy: LinkProxy | None, at_t: float,
+                     pause_s: float = PAUSE_S) -> list[str]:
     """The link fault really happened and the link came back; what it did, for the table."""
     sim, ev = last_counters(log, "sim"), vehicle_events(log)
     gws = counters_by_pid(log, "gateway")
@@ -477,10 +476,10 @@ def check_link_fault(log: dict, how: str, proxy: LinkProxy | None, at_t: float) 
         # the frames in the trigger chunk never reached the gateway: re-sent by the sim
         assert sim.get("frames_resent", 0) > 0, sim
     if how == "pause":
-        assert proxy is not None and proxy.resumed_wall - proxy.fired_wall >= PAUSE_S - 0.05
+        assert proxy is not None and proxy.resumed_wall - proxy.fired_wall >= pause_s - 0.05
         # the vehicle heard nothing for the whole pause, the gateway timed the link out,
         # and the vehicle said it held (lockstep: its clock stopped), delivered afterwards
-        assert silent >= PAUSE_S - 0.5, silent
+        assert silent >= pause_s - 0.5, silent
         assert gw.get("link_timeouts", 0) >= 1, gw
         assert [m for m in ev if m["kind"] == "hold" and "gateway silent" in
                 (m.get("detail") or "")], "no hold event for the silent gateway"
@@ -526,7 +525,7 @@ def test_fault_mid_mission(runs, fault):
         t_fault_ns = time.time_ns()
         if not link:
             injected, t_fault_ns = inject_process_fault(out, service, how)
-        _, err = p.communicate(timeout=300)
+        _, err = p.communicate(timeout=MISSION_WALL_S + 100)
     finally:
         if p.poll() is None:
             p.kill()

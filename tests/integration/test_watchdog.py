@@ -4,6 +4,7 @@ health file (what the container healthcheck reads) goes stale while the loop is 
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -12,6 +13,7 @@ import time
 
 from common import health
 from common.bus import EXIT_HUNG
+from isobath.procs import READY_S
 
 from .conftest import REPO
 
@@ -40,7 +42,7 @@ def start(tmp_path, watchdog: str) -> tuple[subprocess.Popen[str], str, str]:
                PYTHONPATH=str(REPO))
     p = subprocess.Popen([sys.executable, "-c", SERVICE, trigger], env=env, cwd=REPO,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + READY_S       # a loaded machine starts a process slowly
     while not health.check(hfile, 2.0)[0]:
         assert p.poll() is None, p.communicate()[0]
         assert time.monotonic() < deadline, "the service never wrote its health file"
@@ -56,11 +58,15 @@ def test_hung_loop_exits_for_a_restart(tmp_path):
         assert health.check(hfile, 2.0)[0]
         open(trigger, "w").close()
         t0 = time.monotonic()
-        code = p.wait(timeout=20)
+        code = p.wait(timeout=60)
         out = p.communicate()[0]
         assert code == EXIT_HUNG, out
-        assert "work loop stuck" in out
-        assert 1.5 <= time.monotonic() - t0 < 15     # the 2 s watchdog, not sooner
+        # the 2 s watchdog, not sooner: by the test's clock, and by the service's own
+        # measure of how long its loop was stuck (not how long a loaded machine took to
+        # schedule the exit)
+        assert time.monotonic() - t0 >= 1.5
+        stuck = re.search(r"work loop stuck for ([\d.]+) s", out)
+        assert stuck and 2.0 <= float(stuck.group(1)) < 2.0 + 5.0, out
         ok, why = health.check(hfile, 1.0)
         assert not ok and "last seen" in why
     finally:
@@ -76,7 +82,7 @@ def test_frozen_process_turns_unhealthy_and_recovers(tmp_path):
         ok, why = health.check(hfile, 2.0)
         assert not ok, why
         os.kill(p.pid, signal.SIGCONT)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 30
         while not health.check(hfile, 2.0)[0]:
             assert time.monotonic() < deadline, "healthy again after SIGCONT"
             time.sleep(0.1)

@@ -1,0 +1,160 @@
+"""The fault matrix on a real-time clock: `isobath mission --clock x10` (lawnmower, 8 steps,
+seed 4, as test_faults), each service and the router killed (kill -9, here) or frozen
+(SIGSTOP STOP_S, past the 2 s zenoh lease: test_realtime_faults_stop.py) after epoch 3; the
+vehicle link faults are in test_realtime_faults_link.py (three files: pytest-xdist runs a
+file on one worker). In real time the mission is not bit-exact (when a planner
+epoch starts depends on the machine), so it is checked against what the vehicle itself
+produced, not against a fault-free run:
+
+- every DVL ping on the bus (the gateway's, from the vehicle's first ping on, none
+  skipped) has its soundings batch (in log.mcap or seen live by a session of the test's
+  own on the mission's bus), and the mapping service's retained
+  samples equal the retention rule re-run over those batches (`tools/accounting.py`): none
+  lost that was published, none twice; summary soundings published == ingested;
+- the vehicle was never left without a valid segment past the hold timeout (the sim's
+  vehicle-time gauge `idle_max_vehicle_ms`, no loiter), each step driven once, each segment
+  accepted once and never stale (test_faults.check_segments / check_hold);
+- every retained sample is in the log.
+
+Known defects (reported, not hidden): when the planner falls behind the vehicle by more than
+its lead (one step, 1.9 s of wall time at x10: an outage, or a loaded machine), (1) the
+gateway's contingency drives the next steps and supersedes the planner's late segments, and
+the planner, which learns arrivals only of its own segments, never plans again; or (2) the
+planner's segment is stale before it is sent and the planner re-sends it forever. Either
+way the mission cannot complete. A case that shows one of these signatures in the gateway's
+log (DEFECTS) is stopped and reported as xfail with the evidence; every other outcome is
+asserted.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from domain import config as mcfg
+from tools import accounting
+
+from .conftest import mission_popen
+from .test_faults import (
+    STEPS,
+    check_hold,
+    check_segments,
+    counters_by_pid,
+    inject_process_fault,
+    last_counters,
+    read_bus_log,
+    wait_for,
+)
+
+CLOCK = "x10"
+STOP_S = 3.0        # past the 2 s zenoh lease; 30 s of vehicle time, under the 60 s hold
+V = "auv/690"
+SERVICES = ["mapping", "planner", "navigation", "gateway", "logger", "router"]
+# the sim's clock-jump fault (another task) joins the matrix here, e.g. ("sim", "jump")
+KILLS = [(s, "kill") for s in SERVICES]      # the SIGSTOPs: test_realtime_faults_stop.py
+# the known defects' signatures in the gateway's log, and what they mean
+DEFECTS = {
+    "superseded by the contingency": "the planner never plans again after the contingency "
+                                     "superseded its segment",
+    "went stale before it was sent": "the planner re-sends a segment that was stale when "
+                                     "planned (its epoch's time lagged the vehicle's) and "
+                                     "never re-plans it: the vehicle loiters",
+}
+DONE = re.compile(r"done in [\d.]+ s")
+
+
+def run_mission(out: Path, extra: list[str], inject) -> tuple[subprocess.Popen[str], str,
+                                                                 accounting.BusWatch | None]:
+    """Start the x10 mission, attach a bus watch once its router is up, run `inject(out)`,
+    and wait for the end; on a known defect's signature (DEFECTS) stop it and xfail."""
+    p = mission_popen(out, "--clock", CLOCK, *extra, timeout_s=240)
+    watch = None
+    try:
+        wait_for(lambda: (out / "pids.json").exists(), 180, "the mission's services")
+        watch = accounting.BusWatch(accounting.router_endpoint(
+            json.loads((out / "pids.json").read_text())["router"]),
+            mcfg.load(out / "mission.toml").mission.vehicle)
+        injected = inject(out) if inject else "link fault (see the relay)"
+        gw_log = out / "logs" / "gateway.log"
+        while p.poll() is None:
+            text = gw_log.read_text(errors="replace")
+            if found := [k for k in DEFECTS if k in text]:
+                p.send_signal(signal.SIGTERM)
+                p.communicate(timeout=120)
+                lines = [ln[24:] for ln in text.splitlines() if found[0] in ln
+                         or "contingency step" in ln]
+                pytest.xfail(f"known defect: {DEFECTS[found[0]]} ({injected}): "
+                             f"{lines[0]} ... {len(lines)} such gateway lines")
+            time.sleep(0.2)     # polling the mission's log files
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        if watch is not None:
+            watch.close()     # its lists stay readable
+    return p, err, watch
+
+
+def check_realtime(out: Path, err: str, watch: accounting.BusWatch | None,
+                   complete_log: bool = True) -> dict:
+    """What every real-time case asserts; returns the figures."""
+    cfg = mcfg.load(out / "mission.toml")
+    log = read_bus_log(out)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["clock"] == CLOCK and len(s["cumulative_reward"]) == STEPS
+    assert s["soundings"]["published"] == s["soundings"]["ingested"], s["soundings"]
+    batches, dvl = accounting.logged_pings(out, cfg.mission.vehicle)
+    live = 0
+    sim = last_counters(log, "sim")
+    if watch is not None:
+        live = len(watch.batches)
+        for k, b in watch.batches.items():
+            batches.setdefault(k, b)
+        dvl |= watch.dvl
+        if watch.sim.get("pings", 0) > sim.get("pings", 0):
+            sim = watch.sim
+    sound = accounting.check_soundings(out, cfg, batches, dvl, int(sim["pings"]))
+    # the vehicle's own count: every ping it made before the gateway stopped was delivered
+    # (the gateway stops before the sim, so the sim may count a few more)
+    assert sound["pings"] <= sim["pings"], (sound, sim)
+    assert sound["samples"] == s["samples"] > 20
+    logged = sorted({m["seq"] for _, m in log[f"{V}/map/samples"]})
+    assert logged == list(range(1, s["samples"] + 1)), "samples missing from the log"
+    seg = check_segments(log, complete_log=complete_log)
+    hold = check_hold(log)
+    return {"summary": s, "sound": sound, "live": live, "seg": seg, "hold": hold, "log": log}
+
+
+def process_fault(tmp_path: Path, service: str, how: str) -> None:
+    out = tmp_path / f"{how}-{service}"
+    p, err, watch = run_mission(out, [], lambda o: inject_process_fault(o, service, how,
+                                                                        STOP_S)[0])
+    assert p.returncode == 0, err[-5000:]
+    r = check_realtime(out, err, watch, complete_log=service != "logger")
+    restarts = r["summary"]["restarts"]
+    if how == "kill":
+        assert f"{service} died" in err and restarts == {service: 1}, restarts
+    else:   # frozen, not dead: only a planner stalled past its lease exits for a restart
+        assert set(restarts) <= {"planner"} and (service == "planner") == bool(restarts), \
+            restarts
+    # the fault reached the service: its heartbeat went quiet, or a new incarnation
+    incarnations = counters_by_pid(r["log"], service) if service != "router" else []
+    if how == "kill" and service not in ("router", "logger"):
+        assert len(incarnations) == 2, len(incarnations)
+    print(f"\n{how}-{service} at {CLOCK}: restarts {restarts or 'none'}; "
+          f"{r['sound']['pings']} pings, all batched ({r['live']} seen live), "
+          f"{r['sound']['samples']} samples = the retention rule's; "
+          f"longest without a segment {r['hold']['idle_vehicle_s']:.1f} s vehicle "
+          f"({r['hold']['idle_wall_s']:.2f} s wall), {r['hold']['holds']} holds, 0 loiter; "
+          f"{' '.join(DONE.findall(err))}")
+
+
+@pytest.mark.parametrize("service", SERVICES)
+def test_kill_on_a_realtime_clock(tmp_path, service):
+    process_fault(tmp_path, service, "kill")
