@@ -79,6 +79,12 @@ def main(argv: list[str] | None = None) -> int:
     ex.add_argument("--jobs", type=int, default=2, help="parallel in-process runs")
     ex.add_argument("--distributed", action="store_true",
                     help="run full distributed missions instead of the in-process cores")
+    ex.add_argument("--cluster", metavar="tcp://HOST:8786", help="run the in-process "
+                    "missions on this Dask.distributed scheduler's workers (dask worker ADDR "
+                    "--nthreads 1, in isobath's environment) instead of the local pool")
+    ex.add_argument("--retries", type=int, default=2, help="--cluster: re-run a run that "
+                    "raised up to this many times (a run whose worker died is rescheduled "
+                    "by the scheduler: distributed.scheduler.allowed-failures)")
     ex.add_argument("--out", default="runs/experiment")
     lk = sub.add_parser("lakes", help="write the evaluation lake suite: DIR/<lake>/terrain.npz, "
                         "mission-wrong.toml, mission-flat.toml (cached), and its table")

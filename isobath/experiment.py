@@ -1,7 +1,8 @@
 """`isobath experiment`: several planners × seeds × missions (lakes), one table and plots
 (docs/design.md §3.5). Each mission is labelled (lake, prior) by `label`; each run is an
 in-process mission (`isobath.inprocess`) in a pool of spawned processes (`--jobs`), or with
-`--distributed` a full `isobath mission`, with one progress line per finished run.
+`--distributed` a full `isobath mission`, or with `--cluster` on a Dask.distributed
+scheduler's workers (`isobath.cluster`), with one progress line per finished run.
 """
 
 from __future__ import annotations
@@ -294,6 +295,9 @@ def _missions(args: Any) -> list[tuple[str, str | None]]:
 
 
 def run(args: Any) -> int:
+    if args.cluster and args.distributed:
+        raise mcfg.ConfigError("--cluster and --distributed: use one (--cluster runs the "
+                               "in-process missions on the cluster's workers)")
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
     bad = [p for p in planners if p not in mcfg.PLANNER_KINDS]
     if bad or not planners:
@@ -321,11 +325,13 @@ def run(args: Any) -> int:
     (out / "runs").mkdir(parents=True, exist_ok=True)
     summaries: list[dict[str, Any] | None] = [None] * len(jobs)
     t0 = time.monotonic()
+    at = f"on {args.cluster}" if args.cluster else \
+        f"{args.jobs if not args.distributed else 1} at a time"
     sys.stderr.write(f"{len(jobs)} runs: {len(groups)} mission(s) × {len(seeds)} seed(s) × "
-                     f"{len(planners)} planner(s), {args.jobs if not args.distributed else 1}"
-                     f" at a time\n")
+                     f"{len(planners)} planner(s), {at}\n")
+    retried: list[str] = []
 
-    def finished(i: int, s: dict[str, Any]) -> None:
+    def finished(i: int, s: dict[str, Any], attempts: int = 1) -> None:
         j = jobs[i]
         s["lake"], s["prior"] = j[5], j[6]
         summaries[i] = s
@@ -336,10 +342,19 @@ def run(args: Any) -> int:
         sys.stderr.write(
             f"[{done}/{len(jobs)}] {_name(j[5:])} {j[1]} seed {j[2]}: final reward "
             f"{s['final_reward']:.2f}, within 10 m "
-            f"{'n/a' if w10 is None else f'{w10:.3f}'}  ({el:.0f} s, eta {eta:.0f} s)\n")
+            f"{'n/a' if w10 is None else f'{w10:.3f}'}  ({el:.0f} s, eta {eta:.0f} s)"
+            + (f", retried: {attempts} attempts\n" if attempts > 1 else "\n"))
         sys.stderr.flush()
+        if attempts > 1:
+            retried.append(name(j))
 
-    if args.distributed:
+    if args.cluster:
+        from isobath.cluster import run_jobs
+        for i, s, n in run_jobs(args.cluster, configs, [name(j) for j in jobs], args.retries):
+            finished(i, s, n)
+        sys.stderr.write(f"{len(retried)} run(s) retried on the cluster"
+                         + (f": {', '.join(retried)}\n" if retried else "\n"))
+    elif args.distributed:
         for i, j in enumerate(jobs):
             finished(i, _distributed(j, out, name(j)))
     else:
