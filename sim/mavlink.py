@@ -30,7 +30,7 @@ import numpy as np
 from mavsdk import ComponentType, Configuration, Mavsdk
 from mavsdk.plugins.action_server import ActionServer
 from mavsdk.plugins.mavlink_direct_server import MavlinkDirectServer, MavlinkMessage
-from mavsdk.plugins.mission_raw_server import MissionRawServer
+from mavsdk.plugins.mission_raw_server import MissionRawServer, MissionRawServerResult
 from scipy.spatial.transform import Rotation
 
 from common import bus
@@ -144,7 +144,9 @@ class MavlinkVehicle:
     def _on_mission(self, result: Any, plan: Any, *_: Any) -> None:
         seg = mission_segment(list(plan.mission_items))
         with self._lock:
-            if seg is None:
+            if result != MissionRawServerResult.SUCCESS:    # e.g. an upload started again
+                self.counters[f"mission_{result.name.lower()}"] += 1
+            elif seg is None:
                 self.counters["mission_unusable"] += 1
             elif seg == self._last:     # a re-upload of the mission it holds: never twice
                 self.counters["mission_duplicate"] += 1

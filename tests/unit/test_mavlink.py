@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import random
-import tracemalloc
 from collections import Counter
 
 import numpy as np
@@ -148,7 +147,10 @@ def test_vehicle_clock_across_reboots():
     assert c.time(20_000) == 20.0
     assert c.time(100) is None and c.reboots == 1           # rebooted: wait for SYSTEM_TIME
     c.system_time(1_700_000_030_000_000, 200)               # 30 s of UTC since the first boot
-    assert c.time(300) == pytest.approx(30.1)
+    assert c.time(300) == 30.1
+    assert c.time(9000) == pytest.approx(38.8)
+    c.system_time(1_700_000_050_000_000, 100)               # rebooted again, SYSTEM_TIME first
+    assert c.reboots == 2 and c.time(200) == 50.1
     d = core.VehicleClock()                                 # a vehicle without SYSTEM_TIME
     d.time(8000)
     assert d.time(500) == pytest.approx(8.0) and d.time(1500) == pytest.approx(9.0)
@@ -267,35 +269,38 @@ def test_crc_errors_and_garbage_are_counted_and_dropped():
     assert [n.t for n in r.of(msg.Nav)] == [1.0, 1.1, 1.2]   # the valid frames after it
 
 
+def rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096
+
+
 def test_a_million_fuzzed_frames():
-    """Valid frames with random bit flips, truncations and junk, 1,000,000 of them: no
-    exception, every frame counted (decoded or dropped), the parser's memory bounded."""
-    r = Rig()
-    r.feed(heartbeat())
+    """The core's parser fed 1,000,000 datagrams: valid frames with random bit flips,
+    truncations, or random bytes. No exception; every bad one counted and dropped; memory
+    bounded (at most one partial frame held, no growth of the process)."""
+    tally = Tally()
+    dec = core.Decoder(tally)
     base = frames(50, 4)
     rng = random.Random(5)
-    tracemalloc.start()
-    n = 0
-    peak0 = None
-    while n < 1_000_000:
-        for _ in range(1000):
-            b = bytearray(base[rng.randrange(len(base))])
-            k = rng.randrange(4)
-            if k == 0:
-                b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
-            elif k == 1:
-                del b[rng.randrange(1, len(b)):]
-            elif k == 2:
-                b = bytearray(rng.randbytes(rng.randrange(1, 60)))
-            r.s.on_bytes(bytes(b), r.now)      # one datagram each
-        n += 1000
-        if n == 100_000:
-            peak0 = tracemalloc.get_traced_memory()[0]
-    used = tracemalloc.get_traced_memory()[0]
-    tracemalloc.stop()
-    c = r.tally.c
-    dropped = (c["mavlink.bad_crc"] + c["mavlink.garbage"] + c["mavlink.bad_frame"]
-               + c["mavlink.unknown"])
-    assert dropped > 100_000, c
-    assert len(r.s.decoder.mav.buf) < 300                     # at most one partial frame
-    assert used - peak0 < 2 << 20, (used, peak0)              # no growth after warm-up
+    good = held = 0
+    rss0 = None
+    for n in range(1_000_000):
+        b = bytearray(base[rng.randrange(len(base))])
+        k = rng.randrange(4)
+        if k == 0:
+            b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
+        elif k == 1:
+            del b[rng.randrange(1, len(b)):]
+        elif k == 2:
+            b = bytearray(rng.randbytes(rng.randrange(1, 60)))
+        good += len(dec.feed(bytes(b)))
+        held = max(held, len(dec.mav.buf) - dec.mav.buf_index)
+        if n == 50_000:
+            rss0 = rss_bytes()
+    c = tally.c
+    dropped = c["mavlink.bad_crc"] + c["mavlink.garbage"] + c["mavlink.bad_frame"] + c[
+        "mavlink.unknown"]
+    assert good > 100_000 and dropped > 500_000, (good, c)   # a cut frame takes the next
+    assert held <= 280, held                                  # one MAVLink 2 frame at most
+    assert len(c) <= 4, c                                     # counters do not grow either
+    assert rss_bytes() - rss0 < 16 << 20, (rss_bytes(), rss0)

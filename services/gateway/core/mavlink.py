@@ -90,18 +90,14 @@ class VehicleClock:
     offset: float = 0.0
     last_boot_ms: int = -1
     last_t: float = 0.0
-    anchor0: float | None = None    # UTC - boot of the first SYSTEM_TIME
+    anchor0: int | None = None      # UTC - boot (µs) of the first boot
     synced: bool = True             # the offset of this boot is known
     reboots: int = 0
 
     def time(self, boot_ms: int) -> float | None:
         """The vehicle time of a message stamped boot_ms, or None (unknown: after a reboot,
         until the vehicle's SYSTEM_TIME)."""
-        if self.last_boot_ms >= 0 and boot_ms < self.last_boot_ms - 1000 * REBOOT_BACK_S:
-            self.reboots += 1
-            self.synced = self.anchor0 is None
-            self.offset = self.last_t - boot_ms / 1000.0
-            self.last_boot_ms = boot_ms
+        self._rebooted(boot_ms)
         if not self.synced:
             return None
         self.last_boot_ms = max(self.last_boot_ms, boot_ms)
@@ -109,14 +105,22 @@ class VehicleClock:
         self.last_t = max(self.last_t, t)
         return t
 
+    def _rebooted(self, boot_ms: int) -> None:
+        if self.last_boot_ms >= 0 and boot_ms < self.last_boot_ms - 1000 * REBOOT_BACK_S:
+            self.reboots += 1
+            self.synced = self.anchor0 is None
+            self.offset = self.last_t - boot_ms / 1000.0
+            self.last_boot_ms = boot_ms
+
     def system_time(self, unix_us: int, boot_ms: int) -> None:
+        self._rebooted(boot_ms)
         if unix_us <= 0:
             return
-        anchor = unix_us / 1e6 - boot_ms / 1000.0
+        anchor = unix_us - 1000 * boot_ms           # µs, exact
         if self.anchor0 is None:
-            self.anchor0 = anchor - self.offset
+            self.anchor0 = anchor - round(self.offset * 1e6)
         elif not self.synced:
-            self.offset, self.synced = anchor - self.anchor0, True
+            self.offset, self.synced = (anchor - self.anchor0) / 1e6, True
 
 
 def beam_angles(q: Any) -> tuple[float, float]:
