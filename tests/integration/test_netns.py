@@ -255,7 +255,7 @@ def test_shore_in_its_own_namespace_follows_a_mission_over_a_lossy_slow_link(tmp
           f"shore -> router: {', '.join(f'{x:.3f}' for x in rtt)} s\n"
           + "\n".join(follow.stderr.splitlines()[-4:]))
     if net.netem:
-        assert "netem" in report and "delay 200ms" in report and " dropped 0," not in \
+        assert "netem" in report and "delay 200" in report and " dropped 0," not in \
             report.split("\n\n")[0], report
     else:
         carried = json.loads(report.split("WIRE", 1)[1])

@@ -265,3 +265,62 @@ def test_bad_tls_settings_are_one_line_errors(tmp_path, pki):
                        cwd=REPO, capture_output=True, text=True, timeout=60, env=env)
     assert r.returncode == 2 and "[vehicle] tls: expected true or false, got 'maybe'" \
         in r.stderr, r.stderr
+
+
+def test_a_tls_end_hung_up_by_another_thread_fails_as_a_plain_socket_would(pki):
+    """The link's threads: one reads (fr.read_frames), one writes, a third hangs up
+    (fr.hang_up, with and without reset) mid-stream. Every time both end on the OSError or
+    end of stream a plain socket gives. The two things that make it so are checked directly
+    (the race itself is rare: 20 rounds with the stdlib's TLS socket did not hit it): a
+    shutdown keeps the TLS object (the stdlib's drops it, under a reader in SSL_read), and
+    a read that loses the race with close (the stdlib's ValueError) is an OSError."""
+    from unittest import mock
+
+    good = mcfg.VehicleTable(start=(0.0, 0.0, 0.0), tls=True, pki=str(pki["good"]))
+    server, client = (security.link_context(good, r) for r in ("vehicle", "gateway"))
+    assert server is not None and client is not None
+    ls = loopback_listener(8, 5.0)
+    errors: list[BaseException] = []
+
+    def guarded(fn, *a) -> None:
+        try:
+            fn(*a)
+        except OSError:
+            pass
+        except BaseException as e:   # what the I/O threads of the sim and gateway would die of
+            errors.append(e)
+
+    def write(s: ssl.SSLSocket) -> None:
+        while True:
+            s.sendall(b"\0" * 4096)
+
+    for i in range(20):
+        raw = socket.create_connection(("127.0.0.1", ls.getsockname()[1]), 5)
+        conn, _ = ls.accept()
+        conn.settimeout(5)
+        accepted: list[ssl.SSLSocket] = []
+        t = threading.Thread(target=lambda c=conn, got=accepted: got.append(
+            security.link_wrap(server, c, "vehicle")))
+        t.start()
+        s = security.link_wrap(client, raw, "gateway")
+        t.join(10)
+        peer = accepted[0]
+        threads = [threading.Thread(target=guarded, args=(fr.read_frames, s, threading.Event(),
+                                                          lambda items: None)),
+                   threading.Thread(target=guarded, args=(write, s))]
+        for th in threads:
+            th.start()
+        time.sleep(0.01 * (i % 5))
+        fr.hang_up(s, reset=bool(i % 2))
+        if not i % 2:
+            assert s._sslobj is not None      # shutdown kept the TLS object
+            s.close()
+        for th in threads:
+            th.join(10)
+            assert not th.is_alive()
+        peer.close()
+    ls.close()
+    assert not errors, errors
+    with mock.patch.object(ssl.SSLSocket, "recv", side_effect=ValueError("unwrapped")):
+        with pytest.raises(OSError, match="link closed"):
+            s.recv(1)
