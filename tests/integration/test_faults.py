@@ -305,7 +305,12 @@ def check_hold(log: dict) -> dict[str, float]:
     h["holds"] = sum(m["kind"] == "hold" for m in ev)
     h["hold_reasons"] = sorted({m.get("detail") or "" for m in ev if m["kind"] == "hold"})
     assert not [m for m in ev if m["kind"] == "loiter"], "the vehicle loitered"
-    assert sim.get("loiters", 0) == 0, sim
+    # the sim's loiter count up to the mission's end (real time: after the final segment
+    # the vehicle holds, and loiters HOLD_S later while the services are being stopped)
+    end = max([m["t"] for m in ev if m["kind"] == "segment_reached"], default=None)
+    hbs = [hb.get("counters") or {} for _, hb in heartbeats(log, "sim")
+           if end is None or hb.get("t") is None or hb["t"] < end + HOLD_S]
+    assert (hbs[-1] if hbs else sim).get("loiters", 0) == 0, sim
     for k in ("idle_vehicle_s", "waypoint_wait_vehicle_s", "idle_wall_s", "clock_stop_s"):
         assert h[k] < HOLD_S, f"vehicle without a segment too long: {k}={h[k]} s ≥ {HOLD_S}"
     return h

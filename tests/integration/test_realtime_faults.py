@@ -124,8 +124,11 @@ def check_realtime(out: Path, err: str, watch: accounting.BusWatch | None,
     # (the gateway stops before the sim, so the sim may count a few more)
     assert sound["pings"] <= sim["pings"], (sound, sim)
     assert sound["samples"] == s["samples"] > 20
+    # every sample in the log, none skipped (real time: mapping goes on retaining after the
+    # mission's snapshot at the last bound, while the services are being stopped)
     logged = sorted({m["seq"] for _, m in log[f"{V}/map/samples"]})
-    assert logged == list(range(1, s["samples"] + 1)), "samples missing from the log"
+    assert logged == list(range(1, len(logged) + 1)) and len(logged) >= s["samples"], \
+        f"samples missing from the log: {sorted(set(range(1, s['samples'] + 1)) - set(logged))}"
     seg = check_segments(log, complete_log=complete_log)
     hold = check_hold(log)
     return {"summary": s, "sound": sound, "live": live, "seg": seg, "hold": hold, "log": log}
