@@ -1,13 +1,14 @@
 """The field deployment across Linux network namespaces, not only on 127.0.0.1: the zenoh
 router in one namespace, every service of the board in another (the gateway's vehicle link
-to the sim over TLS too), the shore station in a third, each link a private 10.201.x.0/24
-(the board link is a veth pair; the shore link delays every packet 200 ms and drops 5 %, both
-ways: `tc netem` where the kernel has it, else a userspace wire between two TUN devices
-doing the same). Everything is the field configuration (mutual TLS, the ACL, the router's
-certificate naming the addresses it is dialled on). `isobath follow` in the shore namespace,
-as the `shore` identity, follows the mission to its end, and the reward it reports is the
-one the board's logger recorded. Needs root and iproute2 (`make test` installs it as root);
-a non-root run skips, saying so. The namespaces are removed at the end."""
+to the sim is TLS too, turned on by ISOBATH_VEHICLE_TLS as in docker-compose.field.yml),
+the shore station in a third, each link a private 10.201.x.0/24 (the board link is a veth
+pair; the shore link delays every packet 200 ms and drops 5 %, both ways: `tc netem` where
+the kernel has it, else a userspace wire between two TUN devices doing the same).
+Everything is the field configuration (mutual TLS, the ACL, the router's certificate
+naming the addresses it is dialled on). `isobath follow` in the shore namespace, as the
+`shore` identity, follows the mission to its end, and the reward it reports is the one the
+board's logger recorded. Needs root and iproute2 (`make test` installs it as root); a
+non-root run skips, saying so. The namespaces are removed at the end."""
 
 from __future__ import annotations
 
@@ -195,10 +196,11 @@ def test_shore_in_its_own_namespace_follows_a_mission_over_a_lossy_slow_link(tmp
     cfg = tmp_path / "mission.toml"
     cfg.write_text(mcfg.dumps(mcfg.load(REPO / "configs" / "claytor.toml", {
         "mission": {"steps": STEPS}, "planner": {"kind": "lawnmower"},
-        "vehicle": {"tls": True, "pki": str(pki)}})))
+        "vehicle": {"pki": str(pki)}})))    # tls: from the environment, as under compose
     out, logs = tmp_path / "out", tmp_path / "logs"
     logs.mkdir()
-    field = {"ISOBATH_ZENOH_CONFIG": str(FIELD), "ISOBATH_ZENOH_PKI": str(pki)}
+    field = {"ISOBATH_ZENOH_CONFIG": str(FIELD), "ISOBATH_ZENOH_PKI": str(pki),
+             security.ENV_VEHICLE_TLS: "true"}
     common = ["--config", str(cfg), "--connect", f"tcp/{BOARD_R}:7447"]
     board = [("logger", "services.logger", ["--out", str(out)]),
              ("mapping", "services.mapping", []), ("navigation", "services.navigation", []),
@@ -235,6 +237,7 @@ def test_shore_in_its_own_namespace_follows_a_mission_over_a_lossy_slow_link(tmp
         assert follow.returncode == 0, follow.stderr[-3000:] + tails(logs)
         assert f"mission complete: {STEPS} steps" in follow.stderr, follow.stderr
         assert all(p.poll() is None for p in procs.values()), tails(logs)
+        assert "(boot" in (sim_log := (logs / "sim.log").read_text()) and "TLS)" in sim_log
     finally:
         codes = {}
         for name in [n for n, _, _ in board][::-1] + ["router"]:
