@@ -133,17 +133,19 @@ class Geometry:
         self.area = area
         self.actions = cfg.actions
         self.step_len = cfg.step
-        self._act = np.array(self.actions, dtype=float)
-        self._buf = np.empty((len(self.actions), 4))
-        self.moves = functools.lru_cache(maxsize=20_000)(self._moves)
+        # caches of functions that do not reference self: a Geometry is no reference cycle,
+        # so a dropped one is freed at once (not by a later full gc pass over its caches)
+        self.moves = functools.lru_cache(maxsize=20_000)(functools.partial(
+            _moves, area.edges, area.tol, np.array(self.actions, dtype=float), self.step_len,
+            np.empty((len(self.actions), 4))))
         self.pair = functools.lru_cache(maxsize=1024)(
             Lawnmowers(area, self.actions, self.step_len).paths)
 
-    def _moves(self, s: State) -> list[tuple[int, State]]:
-        buf = self._buf
-        c = dynamics.moves(self.area.edges, self.area.tol, s[0], s[1], s[2], self._act,
-                           self.step_len, buf)
-        return [(int(i), State(h, n, e)) for i, h, n, e in buf[:c].tolist()]
+
+def _moves(edges: NDArray[np.float64], tol: float, act: NDArray[np.float64], step_len: float,
+           buf: NDArray[np.float64], s: State) -> list[tuple[int, State]]:
+    c = dynamics.moves(edges, tol, s[0], s[1], s[2], act, step_len, buf)
+    return [(int(i), State(h, n, e)) for i, h, n, e in buf[:c].tolist()]
 
 
 class Evaluator:
