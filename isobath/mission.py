@@ -278,14 +278,12 @@ def run(args: Any) -> int:
           f"{summary['certified_bound']:.3f}, within_10m {summary['isobath']['within_10m']}"
           f"\n  {out / 'summary.json'}\n  {out / 'report.md'}\n  {out / 'log.mcap'}",
           file=sys.stderr)
-    if bad:
-        print(f"warning: services that did not stop cleanly: {json.dumps(bad)}",
-              file=sys.stderr)
-        return 1
     if summary["degraded"]:     # docs/design.md §6: the map or plan did not advance
         print(f"error: the mission's map or plan was degraded: {'; '.join(summary['degraded'])}",
               file=sys.stderr)
-        return 1
-    return 0
+    if bad:
+        print(f"warning: services that did not stop cleanly: {json.dumps(bad)}",
+              file=sys.stderr)
+    return 1 if bad or summary["degraded"] else 0
 
 
