@@ -109,6 +109,24 @@ class StreamClock:
         out.accepted.append((stamp, item))
 
 
+class Persistent:
+    """Drops at the receiver's clock: persistent (a degraded service, docs/design.md §6)
+    once `n` of them fall within `window_s`."""
+
+    def __init__(self, n: int = 10, window_s: float = 60.0) -> None:
+        self._at: collections.deque[float] = collections.deque(maxlen=n)
+        self.window_s = window_s
+
+    def add(self, now: float, n: int = 1) -> None:
+        self._at.extend([now] * n)
+
+    def why(self, now: float, what: str) -> str | None:
+        d = self._at
+        if len(d) == d.maxlen and now - d[0] < self.window_s:
+            return f"input rejected persistently: {len(d)} {what} dropped in {now - d[0]:.0f} s"
+        return None
+
+
 def _shift(m: Any, by: float, names: tuple[str, ...]) -> Any:
     """A copy of message `m` with its time fields in `names` (those set) moved by `by` s."""
     moved = {n: getattr(m, n) + by for n in names if getattr(m, n, None) is not None}

@@ -7,7 +7,7 @@ import dataclasses
 
 import pytest
 
-from common.timebase import DUPLICATE, HELD, OK, RESYNC, StreamClock, TimeBase
+from common.timebase import DUPLICATE, HELD, OK, RESYNC, Persistent, StreamClock, TimeBase
 
 
 def feed(c: StreamClock, stamps: list[float], now: float = 0.0) -> list[float]:
@@ -138,3 +138,15 @@ def test_time_base_resyncs_a_link_whose_nav_and_dvl_frames_share_stamps() -> Non
     out = run_base(tb, frames)
     assert len(out) == len(frames) and tb.clock.counters["resyncs"] == 1
     assert [f.t for f in out[::2]] == pytest.approx(ticks(10.0, 40))
+
+
+def test_persistent_drops_within_the_window_only() -> None:
+    p = Persistent(n=3, window_s=10.0)
+    p.add(0.0)
+    p.add(4.0, 1)
+    assert p.why(4.0, "stamps") is None                 # 2 of 3
+    p.add(9.0)
+    assert p.why(9.0, "stamps") == "input rejected persistently: 3 stamps dropped in 9 s"
+    assert p.why(10.5, "stamps") is None                # the oldest left the window
+    p.add(30.0, 3)
+    assert p.why(30.0, "x") == "input rejected persistently: 3 x dropped in 0 s"

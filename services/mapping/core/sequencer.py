@@ -8,18 +8,18 @@ clock) is an argument wherever it matters.
 
 from __future__ import annotations
 
-import collections
 import math
 from dataclasses import dataclass, field
 
+from common.timebase import Persistent
 from proto.messages import Soundings
 
 GAP_WAIT_S = 0.3
 HISTORY_RETRY_S = 1.0
 #: held: pings this far ahead, times more than AHEAD_S + PING_PERIOD_S per ping after the last
 AHEAD_S, PING_PERIOD_S, AHEAD_PINGS, AGREE = 10.0, 2.0, 1000, 3
-#: degraded: a gap open this long (s), or DROPS_DEGRADED outliers within DROPS_WINDOW_S
-GAP_DEGRADED_S, DROPS_DEGRADED, DROPS_WINDOW_S = 30.0, 10, 60.0
+#: degraded: a gap open this long (s) (or outliers: `Persistent`)
+GAP_DEGRADED_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,7 @@ class BatchSequencer:
         self.rate = rate                                 # the mission clock's factor
         self._released_at = 0.0                          # `now` of the last release
         self.far: list[Soundings] = []                   # held far from the stream, in a row
-        self._drops: collections.deque[float] = collections.deque(maxlen=DROPS_DEGRADED)
+        self._drops = Persistent()
 
     def offer(self, s: Soundings, now: float) -> Sequenced:
         """One live batch, received at time ``now``."""
@@ -129,7 +129,7 @@ class BatchSequencer:
         return True
 
     def _drop(self, dropped: list[tuple[Soundings, str]], now: float, out: Sequenced) -> None:
-        self._drops.extend(now for _ in dropped)
+        self._drops.add(now, len(dropped))
         out.outliers += dropped
 
     def degraded(self, now: float) -> str | None:
@@ -137,11 +137,7 @@ class BatchSequencer:
         if self.gap_since is not None and now - self.gap_since > GAP_DEGRADED_S:
             return (f"soundings after ping {self.last_ping} missing for "
                     f"{now - self.gap_since:.0f} s (navigation's history does not fill them)")
-        d = self._drops
-        if len(d) == d.maxlen and now - d[0] < DROPS_WINDOW_S:
-            return (f"input rejected persistently: {len(d)} implausible soundings batches "
-                    f"dropped in {now - d[0]:.0f} s")
-        return None
+        return self._drops.why(now, "implausible soundings batches")
 
     def history_due(self, now: float) -> float | None:
         """The time after which to ask navigation's history now (then asked again only after

@@ -16,7 +16,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any, NamedTuple
 
-from common.timebase import DUPLICATE, RESYNC, StreamClock
+from common.timebase import DUPLICATE, RESYNC, Persistent, StreamClock
 from proto import messages as msg
 from services.navigation.core.nav_core import MAX_WAIT_S, NavigationCore, no_soundings
 
@@ -31,9 +31,8 @@ REPLAY_GIVE_UP_S = 10.0
 LOGGER_WAIT_S = 2.0
 #: a stamp more than this (vehicle s, or pings) past its stream's last is held (§4.1)
 AHEAD_S, AHEAD_PINGS = 10.0, 1000
-#: degraded: moving this long (vehicle s) without a sounding, or this many outliers dropped
-#: within DROPS_WINDOW_S of the receiver's clock
-NO_SOUNDINGS_S, DROPS_DEGRADED, DROPS_WINDOW_S = 30.0, 10, 60.0
+#: degraded: moving this long (vehicle s) without a sounding (or outliers: `Persistent`)
+NO_SOUNDINGS_S = 30.0
 MOVING_M_S = 0.1
 
 class Duplicate(NamedTuple):
@@ -59,7 +58,7 @@ class SoundingsStream:
                        "ping": StreamClock(AHEAD_PINGS)}
         #: dropped outliers and re-syncs, (counter, what, why), for the node to report
         self.notices: list[Duplicate] = []
-        self._drops: collections.deque[float] = collections.deque(maxlen=DROPS_DEGRADED)
+        self._drops = Persistent()
         self._quiet_since: float | None = None     # moving without soundings since (vehicle t)
         self._last_sounding: float | None = None
         self.history: collections.deque[tuple[float, bytes]] = collections.deque(
@@ -103,7 +102,7 @@ class SoundingsStream:
         if got.verdict == DUPLICATE:
             return None
         for st, _, why in got.dropped:
-            self._drops.append(now)
+            self._drops.add(now)
             self.notices.append(Duplicate(f"clock.{name}_outliers", f"dropped {name} "
                                           f"{st:.3f}", why))
         if got.verdict == RESYNC:
@@ -140,11 +139,7 @@ class SoundingsStream:
                 f"the last at t={self._last_sounding:.1f}"
             return (f"no DVL soundings for {self.vehicle_time - self._quiet_since:.0f} s of "
                     f"vehicle time while the vehicle moves ({last})")
-        d = self._drops
-        if len(d) == d.maxlen and now - d[0] < DROPS_WINDOW_S:
-            return (f"input rejected persistently: {len(d)} implausible nav/DVL stamps "
-                    f"dropped in {now - d[0]:.0f} s")
-        return None
+        return self._drops.why(now, "implausible nav/DVL stamps")
 
     def _batches(self, released: list[tuple[float, Any, Any]]) -> list[bytes]:
         """Encode (t, ping, soundings or None: no pose, an empty batch keeps the time)."""
