@@ -1,6 +1,6 @@
 """`make bench`: run every benchmark and print its figures (medians of repeats).
 
-    python -m bench [NAME ...]     # names: navigation gp planner link view guarantee soak
+    python -m bench [NAME ...]     # names: navigation gp planner link mavlink view guarantee soak
     (soak, the chaos soak, runs only when named: `make soak`, `python -m bench.bench_soak -h`)
 """
 
@@ -17,6 +17,7 @@ BENCHES = {
     "gp": "bench.bench_gp",
     "planner": "bench.bench_planner",
     "link": "bench.bench_link",
+    "mavlink": "bench.bench_mavlink",
     "view": "bench.bench_view",
     "guarantee": "bench.bench_guarantee",
     "soak": "bench.bench_soak",

@@ -16,10 +16,7 @@ from typing import Any
 
 from pymavlink import mavutil
 
-from common.bus import Runtime
 from domain.area import Area
-from proto import keys
-from proto import messages as msg
 from services.gateway.core.mavlink import MavlinkSession
 from services.gateway.node import RETRY_FIRST_S, RETRY_LAST_S, GatewayNode
 
@@ -31,37 +28,22 @@ class MavlinkGatewayNode(GatewayNode):
     def __init__(self, vehicle: str, area: Area, clock: str, endpoint: str, system: int,
                  local: Any = None, **contingency: Any) -> None:
         self.vehicle, self.endpoint = vehicle, endpoint
-        self._session = functools.partial(
+        self._mav = functools.partial(
             MavlinkSession, vehicle, area, clock, endpoint, system=system, local=local,
             contingency=contingency)
+        self._session = self._make
         self._conn: Any = None
         self._thread: threading.Thread | None = None
         self._closing = threading.Event()
 
-    def start(self, rt: Runtime) -> None:
-        self.rt = rt
-        v = self.vehicle
-        pubs = {msg.Nav: rt.publisher(keys.nav(v)), msg.Dvl: rt.publisher(keys.dvl(v)),
-                msg.VehicleEvent: rt.publisher(keys.vehicle_event(v))}
-        self.mav = self._session(write=self._write, tally=rt,
-                                 publish=lambda m: pubs[type(m)].put(m.encode()))
-        self.link = self.mav.link
-        rt.subscribe_ordered(keys.plan_streams(v), {
-            keys.plan_epoch(v): self._decoded(msg.Epoch, self._then(self.link.on_epoch)),
-            keys.plan_segment(v): self._decoded(msg.Segment, self._then(self.link.on_segment))})
-        self._thread = threading.Thread(target=self._io, name="mavlink", daemon=True)
-        self._thread.start()
+    def _make(self, send: Any, tally: Any, publish: Any) -> Any:
+        """For `GatewayNode.start`: the MAVLink session; its LinkSession is `self.link`."""
+        self.mav = self._mav(write=self._write, tally=tally, publish=publish)
+        return self.mav.link
 
     @property
     def counters(self) -> dict[str, int]:
         return self.mav.counters
-
-    def _then(self, take: Any) -> Any:
-        """`take(m)`, then whatever it queued goes to the vehicle at once."""
-        def run(m: Any) -> None:
-            take(m)
-            self.mav.tick(time.monotonic())
-        return run
 
     def close(self) -> None:
         self._closing.set()

@@ -80,8 +80,13 @@ def check_once(log: dict) -> dict[str, Any]:
 
 
 def close(a: dict, b: dict) -> None:
-    for k in ("samples", "final_reward"):
+    """The same mission within noise: samples, reward and the guarantee's figures within
+    2 %, the hypotheses held (or failed) at the same steps."""
+    for k in ("samples", "final_reward", "initial_bound", "certified_bound"):
         assert a[k] == pytest.approx(b[k], rel=0.02), (k, a[k], b[k])
+    assert a["hypotheses_held"] == b["hypotheses_held"]
+    assert [f["step"] for f in a["hypothesis_failures"]] == [
+        f["step"] for f in b["hypothesis_failures"]]
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +99,6 @@ def test_lockstep_mavlink_equals_tcp(tcp):
     base, ref = tcp
     got = run(base / "mavlink", "--link", "mavlink")
     close(got, ref)
-    assert got["hypotheses_held"] and ref["hypotheses_held"]
     check_once(bus_log(base / "mavlink"))
     print(f"\nlockstep tcp: samples {ref['samples']} reward {ref['final_reward']:.3f}; "
           f"mavlink: samples {got['samples']} reward {got['final_reward']:.3f}")

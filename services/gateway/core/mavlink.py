@@ -376,7 +376,7 @@ class MavlinkSession:
                 round(p[0] * LOCAL_SCALE), round(p[1] * LOCAL_SCALE), seg.depth)
         speed = mav.MAVLink_mission_item_int_message(
             self.system, 1, 1, mav.MAV_FRAME_MISSION, mav.MAV_CMD_DO_CHANGE_SPEED, 0, 1,
-            0, seg.speed, -1, 0, 0, 0, 0)
+            1, seg.speed, -1, 0, 0, 0, 0)     # ground speed, m/s
         return [wp(0, seg.start), speed, wp(2, seg.end)]
 
     def _request(self, m: Any, now: float) -> None:
