@@ -109,7 +109,7 @@ class Runtime:
         self.loops = 0
         self.exit_code = 0
         self._hb_pub: Any = None
-        self._ev_pub: Any = None
+        self.events: Any = None    # the vehicle-event publisher (a node may declare it)
         self._node: Any = None
         self.degraded: str | None = None    # why the node's work is not advancing (§6)
         self._hb_last = 0.0
@@ -196,10 +196,10 @@ class Runtime:
     def event(self, kind: str, detail: str) -> None:
         """Raise a vehicle event `kind` ("clock", "degraded": docs/design.md §6), stamped
         with the node's vehicle time, its detail prefixed with this service's name."""
-        if self._ev_pub is None:
-            self._ev_pub = self.publisher(keys.vehicle_event(self.vehicle))
+        if self.events is None:
+            self.events = self.publisher(keys.vehicle_event(self.vehicle))
         t = getattr(self._node, "vehicle_time", None) or 0.0
-        self._ev_pub.put(VehicleEvent(t=max(0.0, t), kind=kind,
+        self.events.put(VehicleEvent(t=max(0.0, t), kind=kind,
                                       detail=f"{self.name}: {detail}").encode())
 
     def decode(self, cls: type[M], payload: bytes, key: str = "") -> M | None:

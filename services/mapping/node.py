@@ -72,6 +72,7 @@ class MappingNode:
         self.pub_grid = rt.publisher(keys.map_grid(v), reliable=False)
         self.pub_isobath = rt.publisher(keys.map_isobath(v), reliable=False)
         self.pub_model = rt.publisher(keys.map_model(v))
+        rt.events = rt.publisher(keys.vehicle_event(v))   # clock, degraded (§6)
         rt.subscribe(keys.soundings(v), self.on_soundings)
         rt.queryable(keys.map_predict(v), self.on_predict)
         rt.queryable(keys.map_snapshot(v), self.on_snapshot)

@@ -50,6 +50,7 @@ class NavigationNode:
     def start(self, rt: Runtime) -> None:
         self.rt = rt
         self.pub = rt.publisher(keys.soundings(self.vehicle))
+        rt.events = rt.publisher(keys.vehicle_event(self.vehicle))   # clock, degraded (§6)
         self.catch_up.start = time.monotonic()
         # one subscriber for both, so a ping is never seen before the nav sent before it
         rt.subscribe_ordered(keys.vehicle_streams(self.vehicle),
