@@ -11,11 +11,15 @@ import math
 import numpy as np
 import pytest
 
-from domain.fallback import footprint
+from domain import config
+from domain.fallback import footprint, statement
+from domain.gp import LocalGP
 from proto import messages as m
 from proto.schema import ProtoError
 from services.navigation.core import BEAM_REASONS, NavigationCore, SoundingsStream
+from services.planner.core.receding_horizon import RecedingHorizon, prefix_set
 from tests.reference.beam_oracle import soundings_from_ranges
+from tests.unit.test_receding_horizon import MISSION, Vehicle
 
 ONE = np.ones(1, dtype=bool)
 
@@ -150,3 +154,20 @@ def test_a_single_beam_footprint_is_what_on_track_soundings_retain(turn) -> None
     # the default (a 4-beam DVL's zig-zag, ±3 m) fantasizes 9 a step
     assert np.diff(footprint(np.array([[0.0, 0.0], [0.0, 30.0], [0.0, 60.0]]), 6.0)[1]
                    ).tolist() == [9]
+
+
+def test_the_planner_states_its_fallback_on_a_single_beam_footprint() -> None:
+    cfg = config.load(MISSION, {"mission": {"steps": 4}, "planner": {"kind": "lawnmower"},
+                                "sensor": {"kind": "single-beam"}})
+    rh, car = RecedingHorizon(cfg), Vehicle(cfg)
+    car.run(rh, 4)
+    lead = cfg.planner.sample_delay_s * cfg.vehicle.speed
+    for k, ep in enumerate(rh.epochs):
+        data = prefix_set(car.samples, rh.arrivals[k - 1] if k else -1.0, rh.retain)
+        pts = np.vstack([[ep["root"][1:]], np.vstack([ep["path"], ep["terminal"]])[:, 1:]])
+        gp = LocalGP(rh.params, rh.prior, data)
+        mine, dvl = (statement(gp, rh.level, rh.beta, pts, lead, on_track=o) for o in (True,
+                                                                                   False))
+        assert ep["fallback_expected"] == pytest.approx(mine.expected, abs=1e-9)
+        assert ep["fallback_sd"] == pytest.approx(mine.sd, abs=1e-9)
+        assert abs(mine.expected - dvl.expected) > 1e-6     # the footprint matters
