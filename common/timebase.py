@@ -9,8 +9,10 @@ the receiver's own estimate of the stream's time (e.g. the DVL's against the nav
 outside is held, not dropped: `agree` consecutive held stamps, each plausible after the one
 before, say the stream's clock moved (re-synchronise: all of them are accepted, in order);
 a plausible stamp while some are held says they were outliers (dropped, with the reason). A
-stamp not after the last accepted is a duplicate if the stream had it, else held like a far
-one (a clock that went back). Pure: the receiver's clock `now` (s) is an argument.
+stamp not after the last accepted is a duplicate if the stream had it or it is less than
+`ahead` before the last (time going back a little: dropped until the stream passes its
+last again), else held like a far one (a clock that went back). Pure: the receiver's clock
+`now` (s) is an argument.
 """
 
 from __future__ import annotations
@@ -74,8 +76,8 @@ class StreamClock:
             self.pending = []
             self._accept(stamp, now, item, out)
             return out
-        if stamp <= self.last and self._seen[stamp]:
-            return Offered(DUPLICATE)
+        if stamp <= self.last and (self._seen[stamp] or stamp >= self.last - self.ahead):
+            return Offered(DUPLICATE)    # a repeat, or time going back less than `ahead`
         p = self.pending
         if p and not self._plausible(stamp, p[-1][0], p[-1][1], now, equal=True):
             out = Offered(HELD, dropped=[(s, it, f"{s - self.last:+.3f} from the stream's last "

@@ -62,16 +62,11 @@ def test_duplicates_and_time_going_backwards_are_dropped() -> None:
     seq = BatchSequencer()
     for p in (1, 2):
         seq.offer(batch(p), 0.0)
-    for s in (batch(2), batch(1)):
+    for s in (batch(2), batch(1), batch(3, t=2.0), batch(3, t=0.5)):
         out = seq.offer(s, 0.0)
         assert out.ready == [] and [d.batch for d in out.duplicates] == [s]
         assert (out.duplicates[0].last_ping, out.duplicates[0].last_t) == (2, 2.0)
-    # time not after the last: held (a clock that went back shows in AGREE in a row), then
-    # dropped as outliers by the next batch within reach, whose ping they did not take
-    back = [batch(3, t=2.0), batch(3, t=0.5)]
-    assert all(seq.offer(s, 0.0).ready == [] for s in back)
-    out = seq.offer(batch(3), 0.0)
-    assert pings(out) == [3] and [b for b, _ in out.outliers] == back[1:]
+    assert pings(seq.offer(batch(3), 0.0)) == [3]
     # a batch waiting ahead of a gap that arrives twice is released once
     seq.offer(batch(5), 0.0)
     seq.offer(batch(5), 0.0)

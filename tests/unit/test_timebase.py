@@ -35,7 +35,7 @@ def test_one_far_future_stamp_is_dropped_and_the_stream_goes_on() -> None:
     assert c.counters == {"held": 1, "dropped": 1, "resyncs": 0}
 
 
-@pytest.mark.parametrize("jump", [3600.0, -600.0, 30.0, -3.0])
+@pytest.mark.parametrize("jump", [3600.0, -600.0, 30.0, -30.0])
 def test_a_real_clock_move_resyncs_after_agree_stamps_and_loses_none(jump: float) -> None:
     c = StreamClock(ahead=5.0, agree=3)
     before = ticks(1000.0, 20)
@@ -47,6 +47,14 @@ def test_a_real_clock_move_resyncs_after_agree_stamps_and_loses_none(jump: float
     assert [s for g in got for s, _ in g.accepted] == after      # none lost, in order
     assert got[2].moved == pytest.approx(jump)
     assert c.counters["resyncs"] == 1 and c.counters["dropped"] == 0
+
+
+def test_time_going_back_less_than_ahead_is_a_duplicate_until_it_passes_the_last() -> None:
+    c = StreamClock(ahead=5.0)
+    feed(c, ticks(0.0, 100))                          # last 9.9
+    verdicts = [c.offer(s, 0.0).verdict for s in (7.05, 9.85, 9.9)]
+    assert verdicts == [DUPLICATE] * 3 and c.counters["held"] == 0
+    assert c.offer(10.0, 0.0).verdict == OK
 
 
 def test_small_forward_steps_within_ahead_pass_without_a_resync() -> None:

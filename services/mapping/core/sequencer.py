@@ -1,6 +1,7 @@
 """Soundings batches in DVL-ping order, exactly once; gaps filled from navigation's history
-(the rules: docs/design.md §4.3). A batch far from the stream (its ping far ahead, its time
-not after the last or far after it: §4.1) is held until AGREE in a row agree (the stream
+(the rules: docs/design.md §4.3). A batch not after the last (its ping, or its time by less
+than AHEAD_S) is a duplicate; one far from the stream (its ping far ahead, its time far
+before or after the last: §4.1) is held until AGREE in a row agree (the stream
 moved: they are followed) or one within reach comes (they were outliers: dropped and noted,
 their pings still free). Pure: the current time (s, any monotonic
 clock) is an argument wherever it matters.
@@ -84,7 +85,8 @@ class BatchSequencer:
 
     def _offer(self, s: Soundings, now: float, authoritative: bool, out: Sequenced,
                checked: bool = False) -> Sequenced:
-        if self.last_ping is not None and s.ping <= self.last_ping:
+        if self.last_ping is not None and (s.ping <= self.last_ping or (
+                self.last_t - AHEAD_S <= s.t <= self.last_t)):
             out.duplicates.append(Duplicate(s, self.last_ping, self.last_t))
             return out
         if not (authoritative or checked) and self._far_ahead(s, now, out):

@@ -99,8 +99,8 @@ class SoundingsStream:
         c = self.clocks[name]
         ref = self.last_nav_t if name == "dvl" and math.isfinite(self.last_nav_t) else None
         got = c.offer(stamp, now, m, ref)
-        if got.verdict == DUPLICATE:
-            return None
+        if got.verdict == DUPLICATE:     # a ping's time may repeat: its seq decides
+            return [m] if name == "dvl" else None
         for st, _, why in got.dropped:
             self._drops.add(now)
             self.notices.append(Duplicate(f"clock.{name}_outliers", f"dropped {name} "
