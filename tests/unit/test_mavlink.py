@@ -236,9 +236,10 @@ def test_link_loss_and_return():
     r.now += 10.0
     r.s.tick(r.now)
     assert [m.get_type() for m in r.sent()] == ["HEARTBEAT"]    # still heard by the vehicle
-    r.feed(heartbeat(), *tick_msgs(1100))
+    r.feed(*tick_msgs(1100))                    # back: its first data is not lost
     r.s.tick(r.now)
     assert [e.kind for e in r.of(msg.VehicleEvent)][-1] == "link_up"
+    assert [n.t for n in r.of(msg.Nav)] == [1.0, 1.1]
     upload(r)                                   # the upload starts again, exactly once
     assert [(e.seq, e.kind) for e in r.events("segment_accepted")] == [(1, "segment_accepted")]
 
@@ -304,3 +305,37 @@ def test_a_million_fuzzed_frames():
     assert held <= 280, held                                  # one MAVLink 2 frame at most
     assert len(c) <= 4, c                                     # counters do not grow either
     assert rss_bytes() - rss0 < 16 << 20, (rss_bytes(), rss0)
+
+
+def test_global_position_with_a_mission_origin():
+    """With [mission] origin, GLOBAL_POSITION_INT is the position (LOCAL_POSITION_NED is
+    ignored): a point 100 m north and 50 m east of the origin by pyproj's geodesic."""
+    from pyproj import Geod
+
+    from domain.geodesy import LocalFrame
+    lat0, lon0 = 37.2, -80.4
+    frame = LocalFrame(lat0, lon0)
+    r = Rig()
+    r.s.local = lambda la, lo: tuple(float(v) for v in frame.to_local(la, lo))
+    g = Geod(ellps="WGS84")
+    lon1, lat1, _ = g.fwd(lon0, lat0, 0.0, 100.0)
+    lon2, lat2, _ = g.fwd(lon1, lat1, 90.0, 50.0)
+    r.feed(heartbeat(), mav.MAVLink_attitude_message(1000, 0, 0, 0.3, 0, 0, 0),
+           mav.MAVLink_local_position_ned_message(1000, 9, 9, 9, 0, 0, 0),
+           mav.MAVLink_global_position_int_message(
+               1000, round(lat2 * 1e7), round(lon2 * 1e7), 0, -2500, 120, 90, 0, 0))
+    (n,) = r.of(msg.Nav)
+    assert (n.north, n.east) == pytest.approx((100.0, 50.0), abs=0.05)   # degE7: ~1 cm
+    assert n.depth == 2.5 and n.speed == pytest.approx(1.5)
+
+
+@pytest.mark.parametrize("key,value,text", [
+    ("link", "serial", "[vehicle] link: 'serial' is not one of ['tcp', 'mavlink']"),
+    ("mavlink_system", 0, "[vehicle] mavlink_system: must be >= 1, got 0"),
+    ("mavlink", 14550, "[vehicle] mavlink:")])
+def test_bad_vehicle_link_keys_are_one_line_errors(key, value, text):
+    from domain import config as mcfg
+    from isobath.procs import REPO
+    with pytest.raises(mcfg.ConfigError) as e:
+        mcfg.load(REPO / "configs" / "claytor.toml", {"vehicle": {key: value}})
+    assert str(e.value).startswith(text) and "\n" not in str(e.value)

@@ -221,25 +221,22 @@ class MavlinkSession:
             return
         if not self.link.connected:
             self.link.on_connect(now)
-        if kind == "HEARTBEAT":
-            self._heartbeat(m, now)
-        elif not self.link.up:
-            return                      # nothing counts before the vehicle's heartbeat
+        if not self.link.up:            # the vehicle is heard: the link is up
+            self.link.on_frame(fr.Hello(role="vehicle", vehicle=self.vehicle, protocol=1,
+                                        last_seq=self.link.book.last_acked,
+                                        clock=self.clock, t=self.link.vehicle_time), now)
+        if kind == "HEARTBEAT":         # liveness (data frames are too)
+            self.link.on_frame(fr.HeartbeatFrame(count=0), now)
         handler = _HANDLERS.get(kind)
         if handler is None:
             self.tally.count(f"mavlink.rx_other.{kind}")
             return
-        self.link.on_frame(fr.HeartbeatFrame(count=0), now)      # liveness
         handler(self, m, now)
         self._drive(now)
 
     def _heartbeat(self, m: Any, now: float) -> None:
         if m.type in (mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER):
             return                      # another controller, not the vehicle
-        if not self.link.up:
-            self.link.on_frame(fr.Hello(role="vehicle", vehicle=self.vehicle, protocol=1,
-                                        last_seq=self.link.book.last_acked,
-                                        clock=self.clock, t=self.link.vehicle_time), now)
         mode = (bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED), int(m.custom_mode))
         if mode != self._mode:
             self.tally.count("mavlink.mode_changes")
@@ -427,7 +424,7 @@ class MavlinkSession:
 
 
 _HANDLERS: dict[str, Callable[[MavlinkSession, Any, float], None]] = {
-    "HEARTBEAT": lambda s, m, now: None,
+    "HEARTBEAT": MavlinkSession._heartbeat,
     "SYSTEM_TIME": MavlinkSession._system_time,
     "ATTITUDE": MavlinkSession._attitude,
     "LOCAL_POSITION_NED": MavlinkSession._local_position,
