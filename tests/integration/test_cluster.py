@@ -98,8 +98,8 @@ def rows(out: Path) -> list[dict[str, str]]:
 
 def assert_same_rows(got: list[dict[str, str]], want: list[dict[str, str]]) -> None:
     """Same runs in the same order, every column equal but the timings; a float equal to
-    1e-12 relative (the fallback statement's sums differ in the last bit with the heap's
-    alignment, which a run's process history changes, on the local pool as on a worker)."""
+    1e-12 relative (a run's `announced_*` can differ in the last bit with what its process
+    allocated before it, on the local pool as on a worker)."""
     assert [(r["planner"], r["seed"]) for r in got] == [
         ("lawnmower", "0"), ("lawnmower", "1"), ("mcts-tr", "0"), ("mcts-tr", "1")]
     assert [(r["planner"], r["seed"]) for r in want] == [(r["planner"], r["seed"]) for r in got]
@@ -151,6 +151,8 @@ def test_killed_worker_runs_are_retried_elsewhere(cluster, local_rows, tmp_path)
         assert time.monotonic() < deadline and p.poll() is None, "w1 never held a run"
         held = cluster.client.processing(workers=[victim]).get(victim, [])
         time.sleep(0.05)
+    time.sleep(0.5)      # the client submits run by run: let the scheduler place them all
+    held = cluster.client.processing(workers=[victim])[victim]       # a run takes seconds
     os.kill(cluster.procs["w1"].pid, signal.SIGKILL)
     _, err = p.communicate(timeout=900)
     assert p.returncode == 0, err + cluster.log("w2")
