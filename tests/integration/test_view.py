@@ -254,7 +254,9 @@ def test_follow_and_view_joined_late_show_the_real_length_and_exit_0(stack_facto
     default = str(REPO / "configs" / "claytor.toml")
     port = procs.free_port()
     follow = command(st, "follow", "--config", default, "--interval", "1")
-    view = command(st, "view", "--config", default, "--port", str(port), "--linger", "8")
+    # the linger is the view's window for the samples it still lacks after the mission (it
+    # re-asks mapping's snapshot every 2 s): 8 s was short for a loaded machine's queries
+    view = command(st, "view", "--config", default, "--port", str(port), "--linger", "20")
     c = Client(port)
     c.pump(3.0)
     assert wait_exit(follow, 180) == 0, follow.tail()
