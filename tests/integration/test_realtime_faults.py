@@ -56,7 +56,7 @@ CLOCK = "x10"
 STOP_S = 3.0        # past the 2 s zenoh lease; 30 s of vehicle time, under the 60 s hold
 V = "auv/690"
 SERVICES = ["mapping", "planner", "navigation", "gateway", "logger", "router"]
-# the sim's clock-jump fault (another task) joins the matrix here, e.g. ("sim", "jump")
+# the sim's clock jumps: test_realtime_faults_link.py (a sim switch, like the link drop)
 KILLS = [(s, "kill") for s in SERVICES]      # the SIGSTOPs: test_realtime_faults_stop.py
 # the known defects' signatures in the gateway's log, and what they mean
 DEFECTS = {

@@ -21,6 +21,7 @@ PAUSE_S = 4.0
 DROP_S = 2.0
 HALF_STEP_T = 30.0 / 1.6 / 2     # half a segment's driving time (vehicle s): 30 m at 1.6 m/s
 DROP_T = 50.0       # vehicle time of the drop: step 2 or 3 (x10: the first segment at ~6 s)
+JUMP_T = 50.0       # the clock jumps: +1 h at this vehicle time, -10 min 40 s later
 
 
 @pytest.mark.parametrize("how", ["pause", "reset", "drop"])
@@ -49,3 +50,17 @@ def test_link_fault_on_a_realtime_clock(tmp_path, how):
           f"; {r['sound']['pings']} pings, all batched, {r['sound']['samples']} samples = the "
           f"retention rule's; longest without a segment {r['hold']['idle_vehicle_s']:.1f} s "
           f"vehicle, 0 loiter")
+
+
+def test_clock_jump_on_a_realtime_clock(tmp_path):
+    """The sim's vehicle clock jumps +1 h, then -10 min (`--clock-jump`, the gateway keeps
+    the bus on mission time): checked as every real-time case."""
+    out = tmp_path / "clock-jump"
+    p, err, watch = run_mission(out, [f"--sim-arg=--clock-jump={JUMP_T}:3600",
+                                      f"--sim-arg=--clock-jump={JUMP_T + 40}:-600"], None)
+    assert p.returncode == 0, err[-5000:]
+    r = check_realtime(out, err, watch)
+    assert "died" not in err and r["summary"]["restarts"] == {}, err[-3000:]
+    print(f"\nclock jumps at x10: {r['sound']['pings']} pings, all batched, "
+          f"{r['sound']['samples']} samples = the retention rule's; longest without a segment "
+          f"{r['hold']['idle_vehicle_s']:.1f} s vehicle, 0 loiter")
