@@ -88,6 +88,7 @@ class SegmentBook:
     epochs: dict[int, Epoch] = field(default_factory=dict)            # by planner seq
     counters: Counter[str] = field(default_factory=Counter)
     cont_step: int | None = None        # last step sent as contingency since a planner seg
+    cont_end: tuple[float, float] = (0.0, 0.0)      # ... and where it ends
     _sent: set[int] = field(default_factory=set)      # sent on the current connection
     _open: list[int] = field(default_factory=list)    # acked, not reached (sorted)
     _failed: set[int] = field(default_factory=set)    # contingency link seqs that failed
@@ -98,7 +99,8 @@ class SegmentBook:
         "queued" (to be sent), "duplicate" (seq not above the last taken, counted by the
         caller; the link segment of that seq if known), "held" (the vehicle already holds
         it or a later one: a gateway restart), "superseded" (the contingency has already
-        sent its step)."""
+        sent its step, or the segment does not take over at its end: not the next step, or
+        not from where that step ends; the planner re-plans from there, docs/design.md §6)."""
         if seg.seq <= self.last_taken:
             return "duplicate", self.by_link.get(link_seq(seg.seq))
         self.last_taken = seg.seq
@@ -109,7 +111,8 @@ class SegmentBook:
             ls.acked = True
             self.counters["segment_held"] += 1
             return "held", ls
-        if self.cont_step is not None and seg.step <= self.cont_step:
+        if self.cont_step is not None and (seg.step != self.cont_step + 1 or math.dist(
+                seg.start, self.cont_end) > PLAN_MATCH_M):
             self.counters["segment_superseded"] += 1
             return "superseded", ls
         self.cont_step = None
@@ -277,6 +280,6 @@ class SegmentBook:
         ls = LinkSegment(link, seg, None, i)
         self.by_link[link] = ls
         self.pending[link] = ls
-        self.cont_step = step if self.cont_step is None else max(self.cont_step, step)
+        self.cont_step, self.cont_end = step, end
         self.counters["contingency_segments"] += 1
         return ls

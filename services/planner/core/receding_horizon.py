@@ -32,6 +32,7 @@ from proto import messages as msg
 from proto.schema import ProtoError
 from services.planner.core import Budget, Path, PlanResult, State, make_planner
 from services.planner.core import warm_up as geometry_warm_up
+from services.planner.core.stall import contingency_taken
 
 log = logging.getLogger("isobath.planner")
 
@@ -131,6 +132,7 @@ class RecedingHorizon:
         self.arrivals: dict[int, float] = {}
         self.arrival_wall: dict[int, float] = {}    # when each arrival was learnt (wall)
         self.accepted: set[int] = set()
+        self.taken: dict[int, tuple[float, float, float]] = {}  # contingency: step -> its end
         self.final = False
         self.seq = 0
         self.segments: dict[int, msg.Segment] = {}
@@ -154,6 +156,10 @@ class RecedingHorizon:
         the module docstring). `replica_complete`: the sample replica holds every seq the
         watermarks announced."""
         k = self.next_epoch
+        while k in self.taken:      # its epoch first (plan_taken), then the next is sent
+            if watermark_t < self.arrivals.get(k - 1, math.inf):
+                return None
+            k += 1
         if k >= self.steps or not gateway_alive:
             return None
         if k == 0:
@@ -178,6 +184,7 @@ class RecedingHorizon:
                   now: Callable[[], float]) -> Planned:
         """Plan the next epoch on the replica `samples` (lockstep: the samples with t ≤ the
         root's arrival), build its segment, journal both (fsynced) before returning them."""
+        self.plan_taken(samples, watermark_t, now)
         k = self.next_epoch
         if self.lockstep and k > 0:
             samples = prefix_set(samples, self.arrivals[k - 1], self.retain)
@@ -193,6 +200,28 @@ class RecedingHorizon:
                       a_before=self.a_before[k], horizon=int(getattr(prev, "horizon", 0)),
                       complete=bool(getattr(prev, "complete", True)))
         return Planned(rec, epoch, seg)
+
+    def plan_taken(self, samples: SampleSet, watermark_t: float,
+                   now: Callable[[], float]) -> None:
+        """Plan the epochs of steps the contingency drove (their bounds need them) once their
+        root's data is there, with the driven next state; journaled, sent to no one."""
+        while (k := self.next_epoch) in self.taken and watermark_t >= self.arrivals.get(
+                k - 1, math.inf):
+            rec = self.plan(k, prefix_set(samples, self.arrivals[k - 1], self.retain)
+                            if self.lockstep else samples, now)
+            epoch = msg.Epoch(**rec, t=self.arrivals[k - 1], segment=self.seq).encode()
+            self._journal("epoch", sync=True, epoch=epoch, segment=None,
+                          a_before=self.a_before[k])
+
+    def adopt(self, k: int, state: tuple[float, float, float]) -> None:
+        """The contingency drove step k to `state`: epochs planned for step k on (their
+        segments superseded) are dropped, epoch k is planned again with that next state."""
+        self.taken[k] = state
+        if k < len(self.epochs):
+            del self.epochs[k:], self.states[k + 1:]
+            self.lawnmower_values = {j: v for j, v in self.lawnmower_values.items() if j < k}
+            self.a_before = {j: v for j, v in self.a_before.items() if j < k}
+            self.prev = None
 
     def segment(self, k: int, root: tuple[float, float, float],
                 nxt: tuple[float, float, float], t: float) -> msg.Segment:
@@ -223,8 +252,8 @@ class RecedingHorizon:
         res = self.planner.plan(State(*root), k, self.steps, objective, self.area, self.prev,
                                 rng, budget)
         plan_time = now() - t0
-        self.prev = res
-        nxt = tuple(res.path[0])
+        self.prev = None if k in self.taken else res     # a plan not driven is no incumbent
+        nxt = self.taken.get(k, tuple(res.path[0]))
         self.states.append(nxt)
         self.lawnmower_values[k] = float(res.lawnmower_value)
         self.a_before[k] = self._ambiguity(gp, nxt)
@@ -282,14 +311,19 @@ class RecedingHorizon:
         us something new (journaled)."""
         kind = e.kind
         seg = self.segments.get(e.seq) if e.seq is not None else None
-        if kind == "segment_reached" and seg is not None and seg.step not in self.arrivals:
-            self.arrivals[seg.step] = e.t
-            self.arrival_wall[seg.step] = wall
-            self._journal("arrival", step=seg.step, t=e.t)
+        took = contingency_taken(e, self.epoch_payloads)
+        if took is not None and took[0] not in self.taken:
+            self.adopt(*took)
+            self._journal("contingency", step=took[0], state=list(took[1]))
+        step = seg.step if seg is not None else e.step if e.step in self.taken else None
+        if kind == "segment_reached" and step is not None and step not in self.arrivals:
+            self.arrivals[step] = e.t
+            self.arrival_wall[step] = wall
+            self._journal("arrival", step=step, t=e.t)
             return True
-        if kind == "segment_accepted" and seg is not None and seg.step not in self.accepted:
-            self.accepted.add(seg.step)
-            self._journal("accepted", step=seg.step)
+        if kind == "segment_accepted" and step is not None and step not in self.accepted:
+            self.accepted.add(step)
+            self._journal("accepted", step=step)
             return True
         if kind == "mission_complete" and not self.final:
             self.final = True
@@ -319,9 +353,12 @@ class RecedingHorizon:
         return watermark_t >= self.arrivals[k] + self.delay
 
     def account_ready(self, samples: SampleSet, watermark_t: float,
-                      publish: Callable[[bytes], None] | None = None) -> int:
-        """Compute every bound record that is ready, in order, on the replica `samples`;
+                      publish: Callable[[bytes], None] | None = None,
+                      now: Callable[[], float] = lambda: 0.0) -> int:
+        """Compute every bound record that is ready, in order, on the replica `samples`
+        (after the epochs of steps the contingency drove: `plan_taken`, timed by `now`);
         each Bound payload goes to `publish`, then to the journal. Returns how many."""
+        self.plan_taken(samples, watermark_t, now)
         n = 0
         while not self.done and self.bound_ready(k := len(self.bounds), watermark_t):
             data = samples if k == self.steps - 1 else prefix_set(
@@ -431,28 +468,33 @@ class RecedingHorizon:
                 self.arrivals[int(r["step"])] = float(r["t"])
             elif kind == "accepted":
                 self.accepted.add(int(r["step"]))
+            elif kind == "contingency":
+                self.adopt(int(r["step"]), tuple(map(float, r["state"])))
             elif kind == "final":
                 self.final = True
         self.arrival_wall = {k: wall for k in self.arrivals}
         self.counters["state_restored_epochs"] += self.next_epoch
 
     def _restore_epoch(self, r: dict[str, Any]) -> None:
-        ep, seg = msg.Epoch.decode(r["epoch"]), msg.Segment.decode(r["segment"])
+        ep = msg.Epoch.decode(r["epoch"])
         if ep.step != self.next_epoch:
             raise RuntimeError(f"planner state: epoch {ep.step} out of order")
         path = Path(ep.path)
         term = Path(ep.terminal if ep.terminal is not None else ())
         self.epochs.append({f.name: getattr(ep, f.name) for f in msg.Epoch.FIELDS
                             if f.name not in ("t", "segment")})
-        self.states.append(tuple(path[0]))
+        self.states.append(self.taken.get(ep.step, tuple(path[0])))
         self.lawnmower_values[ep.step] = float(ep.lawnmower_value)
         self.a_before[ep.step] = float(r["a_before"])
-        self.prev = PlanResult(
+        self.prev = None if ep.step in self.taken else PlanResult(
             path=path, chosen_value=float(ep.chosen_value),
             remainder_value=None if ep.remainder_value is None else float(ep.remainder_value),
             lawnmower_value=float(ep.lawnmower_value),
             terminal=term, iterations=int(ep.iterations),
             horizon=int(r.get("horizon", len(path))), complete=bool(r.get("complete", True)))
+        if r.get("segment") is None:        # a step the contingency drove: nothing sent
+            return
+        seg = msg.Segment.decode(r["segment"])
         self.segments[seg.seq] = seg
         self.epoch_payloads[seg.seq] = r["epoch"]
         self.seq = seg.seq

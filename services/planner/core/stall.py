@@ -1,10 +1,16 @@
 """The planner's stall policy (pure, wall time passed in): what its work loop does after it
-did not run for a while (SIGSTOP, swap, a frozen VM), before anything is published."""
+did not run for a while (SIGSTOP, swap, a frozen VM), before anything is published; and
+which steps the gateway's contingency drove meanwhile (`contingency_taken`)."""
 
 from __future__ import annotations
 
 import logging
+import re
 from collections import Counter
+from collections.abc import Mapping
+
+from proto import messages as msg
+from proto.frames import split_link_seq
 
 log = logging.getLogger("isobath.planner")
 
@@ -75,3 +81,28 @@ class StallPolicy:
         elif self.seen_gateway_down:
             log.info("re-linked after the stall: publishing again")
             self.hold_until = None
+
+
+# the gateway's events about its contingency steps name them so (proto/LINK.md "Link seq")
+_CONTINGENCY = re.compile(r"link_seq=(\d+) contingency\b")
+
+
+def contingency_taken(e: msg.VehicleEvent, epochs: Mapping[int, bytes]
+                      ) -> tuple[int, tuple[float, float, float]] | None:
+    """(step, the state [heading, north, east] at its end) when `e` says the vehicle accepted
+    a gateway contingency step of one of our plans (`epochs`: our Epoch payloads by segment
+    seq), else None. Contingency step i after planner segment p (link seq p × 1024 + i) drives
+    to the i-th state after the root of p's epoch (its path, then its terminal), as the
+    gateway's `core.segments.SegmentBook.next_contingency` does."""
+    m = _CONTINGENCY.search(e.detail or "")
+    if e.kind != "segment_accepted" or e.seq is not None or e.step is None or m is None:
+        return None
+    p, i = split_link_seq(int(m.group(1)))
+    if i < 1 or p not in epochs:
+        return None
+    ep = msg.Epoch.decode(epochs[p])
+    states = [*ep.path, *(ep.terminal if ep.terminal is not None else ())]
+    if len(states) <= i or int(ep.step) + i != e.step:
+        return None
+    h, n, east = map(float, states[i])
+    return int(e.step), (h, n, east)
