@@ -32,7 +32,7 @@ def run(out: Path, *extra: str, fault=None) -> dict[str, Any]:
     p = mission_popen(out, *extra, args=ARGS, timeout_s=700)
     try:
         if fault:
-            fault(out)
+            fault(out, p)
         _, err = p.communicate(timeout=800)
     finally:
         if p.poll() is None:
@@ -114,14 +114,15 @@ def test_x10_mavlink_equals_tcp(tcp):
           f"mavlink: samples {got['samples']} reward {got['final_reward']:.3f}")
 
 
-def stop_vehicle(out: Path) -> None:
+def stop_vehicle(out: Path, mission) -> None:
     """After epoch STOP_EPOCH, SIGSTOP the vehicle's process (MAVSDK and the model) for
     STOP_S: its UDP side falls silent, then comes back."""
     pids, plog = out / "pids.json", out / "logs" / "planner.log"
     deadline = time.monotonic() + 400
     while not (pids.exists() and plog.exists()
                and f"epoch {STOP_EPOCH}:" in plog.read_text(errors="replace")):
-        assert time.monotonic() < deadline, f"no epoch {STOP_EPOCH}"
+        assert time.monotonic() < deadline and mission.poll() is None, (
+            f"no epoch {STOP_EPOCH}", mission.poll())
         time.sleep(0.2)
     pid = json.loads(pids.read_text())["sim"]
     os.kill(pid, signal.SIGSTOP)
