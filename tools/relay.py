@@ -19,6 +19,24 @@ import threading
 import time
 
 
+def read_chunk(src: socket.socket) -> bytes | None:
+    """What `src` has within 50 ms (b"" if nothing yet); None once it is closed or failed."""
+    try:
+        if not select.select([src], [], [], 0.05)[0]:
+            return b""
+        return src.recv(65536) or None
+    except (OSError, ValueError):
+        return None
+
+
+def shutdown(*socks: socket.socket) -> None:
+    for s in socks:
+        try:
+            s.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+
+
 class Relay:
     def __init__(self, upstream: int) -> None:
         self.upstream = upstream
@@ -74,24 +92,17 @@ class Relay:
             if self.paused.is_set():
                 time.sleep(0.02)
                 continue
-            try:
-                if not select.select([src], [], [], 0.05)[0]:
-                    continue
-                data = src.recv(65536)
-            except (OSError, ValueError):
-                break
-            if not data:
+            data = read_chunk(src)
+            if data == b"":
+                continue
+            if data is None:
                 break
             try:
                 dst.sendall(data)
                 self.forwarded += len(data)
             except OSError:
                 break
-        for s in (src, dst):
-            try:
-                s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
+        shutdown(src, dst)
 
     @staticmethod
     def _rst(s: socket.socket) -> None:

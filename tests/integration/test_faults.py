@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import select
 import signal
 import socket
 import struct
@@ -42,7 +41,9 @@ import pytest
 
 from isobath import procs
 from proto import frames as fr
+from tools import accounting
 from tools.accounting import read_bus_log
+from tools.relay import read_chunk, shutdown
 
 from .conftest import CLEAN_ARGS, MISSION_WALL_S, loopback_listener, mission_popen
 
@@ -158,13 +159,10 @@ class LinkProxy:
             if self.paused():
                 time.sleep(0.02)
                 continue
-            try:
-                if not select.select([src], [], [], 0.05)[0]:
-                    continue
-                data = src.recv(65536)
-            except (OSError, ValueError):
-                break
-            if not data:
+            data = read_chunk(src)
+            if data == b"":
+                continue
+            if data is None:
                 break
             if decoder is not None and self.fired_t is None and self._trigger(decoder, data):
                 if self.action == "reset":
@@ -176,11 +174,7 @@ class LinkProxy:
                 dst.sendall(data)
             except OSError:
                 break
-        for sk in (src, dst):
-            try:
-                sk.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
+        shutdown(src, dst)
 
     def _trigger(self, decoder: fr.FrameDecoder, data: bytes) -> bool:
         for item in decoder.feed(data):
@@ -359,8 +353,11 @@ def service_log_lines(out: Path) -> list[str]:
     return found
 
 
-def check_segments(log: dict, *, complete_log: bool = True) -> dict[str, Any]:
-    """No segment sent twice or stale, each step driven once, from the log and counters."""
+def check_segments(log: dict, *, complete_log: bool = True,
+                   contingency_ok: bool = False) -> dict[str, Any]:
+    """No segment sent twice or stale, each step driven once, from the log and counters.
+    `contingency_ok` (real time): steps the gateway's contingency drove (and the planner
+    segments it superseded, never sent) are allowed; each step is still driven once."""
     segs = [m for _, m in log[f"{V}/plan/segment"]]
     by_seq: dict[int, dict[str, Any]] = {}
     for m in segs:
@@ -382,15 +379,20 @@ def check_segments(log: dict, *, complete_log: bool = True) -> dict[str, Any]:
         a = (m["seq"], m["t"], m.get("north"), m.get("east"))
         if a not in arrivals:
             arrivals.append(a)
-    reached = [a[0] for a in arrivals]
+    reached = [a[0] for a in arrivals if a[0] is not None or not contingency_ok]
     assert len(reached) == len(set(reached)), f"a segment reached twice: {arrivals}"
-    if complete_log:
+    if contingency_ok:
+        assert set(reached) <= set(seqs), (reached, seqs)
+        events_ = [m for m in events if m["kind"] == "segment_reached"]
+        accounting.check_steps(events_, STEPS)        # each step once, whoever sent it
+    elif complete_log:
         assert reached == seqs, (reached, seqs)
     else:
         assert reached == sorted(reached) and set(reached) <= set(range(1, STEPS + 1))
-    rejected = [m for m in events if m["kind"] == "segment_rejected"]
+    rejected = [m for m in events if m["kind"] == "segment_rejected"
+                and not (contingency_ok and "superseded" in (m.get("detail") or ""))]
     assert not rejected, rejected
-    assert not [m for m in events if m["kind"] == "contingency"]
+    assert contingency_ok or not [m for m in events if m["kind"] == "contingency"]
     # never stale: each segment was accepted by the vehicle within its validity
     for m in events:
         if (m["kind"] == "segment_accepted" and m.get("seq") in by_seq

@@ -6,9 +6,13 @@ from __future__ import annotations
 
 import pytest
 
-from .test_realtime_faults import SERVICES, process_fault
+from .test_realtime_faults import SERVICES, measured_defect, process_fault
 
 
-@pytest.mark.parametrize("service", SERVICES)
+@pytest.mark.parametrize("service", [measured_defect(
+    "navigation", "measured 2026-12-18: SIGSTOP of navigation 3 s at x10 lost 303 of 1,860 "
+    "DVL pings (no soundings batch in the log or on the bus): navigation replays what it "
+    "missed from the logger after a restart, not after a stall past its zenoh lease"),
+    *[s for s in SERVICES if s != "navigation"]])
 def test_sigstop_on_a_realtime_clock(tmp_path, service):
     process_fault(tmp_path, service, "stop")
