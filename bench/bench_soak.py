@@ -179,7 +179,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[{now:7.1f} s] STALLED: no step reached for {a.stall:.0f} s (at "
                       f"{progress[0]} of {a.steps}); stopping the mission", flush=True)
                 break
-            if next_fault is not None and now >= next_fault and mission.poll() is None:
+            if (next_fault is not None and now >= next_fault and mission.poll() is None
+                    and progress[0] < a.steps):     # none after the last step
+
                 for name in deaths:     # the supervisor's restarts so far (its stderr)
                     deaths[name] = sum(f"warning: {name} died" in ln for ln in tail)
                 kind, target = choose(rng, kinds, deaths, spare)
