@@ -14,9 +14,8 @@ import sys
 import time
 from pathlib import Path
 
+import distributed  # the dev extra installs it (make setup): no skip when it is missing
 import pytest
-
-distributed = pytest.importorskip("distributed")   # the dev extra installs it (make setup)
 
 REPO = Path(__file__).resolve().parents[2]
 DASK = str(Path(sys.executable).with_name("dask"))
@@ -69,6 +68,15 @@ class Cluster:
                 p.wait()
         for f in self.logs.values():
             f.close()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def warm():
+    """The numba kernels compiled once before any pool process or worker starts (as make
+    setup does): processes compiling the same kernel at once can race on its cache file."""
+    subprocess.run([sys.executable, "-c", "from services.planner.core.planners import warm_up; "
+                    "warm_up(); from domain.objective import warm_up; warm_up()"],
+                   cwd=REPO, check=True, timeout=900)
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,6 @@ from __future__ import annotations
 import subprocess
 import sys
 
-import pytest
-
 from isobath import cli, cluster
 
 EXPERIMENT = ["experiment", "--planners", "lawnmower", "--seeds", "1", "--steps", "2"]
@@ -26,7 +24,6 @@ def test_cluster_and_distributed_exclude_each_other(tmp_path, capsys):
 
 
 def test_no_scheduler_is_one_line(tmp_path, capsys, monkeypatch):
-    pytest.importorskip("distributed")
     from isobath.procs import free_port
     monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 1.0)
     addr = f"tcp://127.0.0.1:{free_port()}"          # nothing listens there
