@@ -91,7 +91,8 @@ def test_one_nav_and_one_ping_an_hour_ahead_from_an_outside_client(tmp_path, cle
                 (str(s.key_expr), s.payload.to_bytes()))) for k in (keys.nav(V), keys.dvl(V))]
             last: dict[str, bytes] = {}
             deadline = time.monotonic() + 300
-            while not (keys.dvl(V) in last and msg.Nav.decode(last[keys.nav(V)]).t > 30.0):
+            while not (keys.dvl(V) in last and keys.nav(V) in last
+                       and msg.Nav.decode(last[keys.nav(V)]).t > 30.0):
                 assert time.monotonic() < deadline and p.poll() is None, "no nav past t=30"
                 try:
                     k, payload = got.get(timeout=1.0)
