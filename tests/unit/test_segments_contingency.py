@@ -267,13 +267,14 @@ def test_contingency_taken_reads_only_the_gateways_contingency_acceptances():
         return m.VehicleEvent(t=1.0, kind=kind, seq=seq, step=step,
                               detail=f"link_seq={link} contingency heading=1.5 index=1")
     assert contingency_taken(ev("segment_accepted", None, 4, 4 * S + 1), epochs) == \
-        (4, (1.5, 30.0, 30.0))
+        [(4, (1.5, 30.0, 30.0))]
     assert contingency_taken(ev("segment_accepted", None, 5, 4 * S + 2), epochs) == \
-        (5, (3.0, 0.0, 30.0))                                   # into the terminal
-    assert contingency_taken(ev("segment_accepted", None, 6, 4 * S + 3), epochs) is None
-    assert contingency_taken(ev("segment_reached", None, 4, 4 * S + 1), epochs) is None
-    assert contingency_taken(ev("segment_accepted", 4, 4, 4 * S + 1), epochs) is None
-    assert contingency_taken(ev("segment_accepted", None, 4, 7 * S + 1), epochs) is None
-    assert contingency_taken(ev("segment_accepted", None, 9, 4 * S + 1), epochs) is None
+        [(4, (1.5, 30.0, 30.0)), (5, (3.0, 0.0, 30.0))]     # into the terminal, and the one
+    #                                                         before it (its event missed)
+    assert contingency_taken(ev("segment_accepted", None, 6, 4 * S + 3), epochs) == []
+    assert contingency_taken(ev("segment_reached", None, 4, 4 * S + 1), epochs) == []
+    assert contingency_taken(ev("segment_accepted", 4, 4, 4 * S + 1), epochs) == []
+    assert contingency_taken(ev("segment_accepted", None, 4, 7 * S + 1), epochs) == []
+    assert contingency_taken(ev("segment_accepted", None, 9, 4 * S + 1), epochs) == []
     plain = m.VehicleEvent(t=1.0, kind="segment_accepted", step=4, detail=f"link_seq={4 * S}")
-    assert contingency_taken(plain, epochs) is None
+    assert contingency_taken(plain, epochs) == []

@@ -311,10 +311,10 @@ class RecedingHorizon:
         us something new (journaled)."""
         kind = e.kind
         seg = self.segments.get(e.seq) if e.seq is not None else None
-        took = contingency_taken(e, self.epoch_payloads)
-        if took is not None and took[0] not in self.taken:
-            self.adopt(*took)
-            self._journal("contingency", step=took[0], state=list(took[1]))
+        for k, state in contingency_taken(e, self.epoch_payloads):
+            if k not in self.taken:
+                self.adopt(k, state)
+                self._journal("contingency", step=k, state=list(state))
         step = seg.step if seg is not None else e.step if e.step in self.taken else None
         if kind == "segment_reached" and step is not None and step not in self.arrivals:
             self.arrivals[step] = e.t

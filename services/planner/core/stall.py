@@ -88,21 +88,21 @@ _CONTINGENCY = re.compile(r"link_seq=(\d+) contingency\b")
 
 
 def contingency_taken(e: msg.VehicleEvent, epochs: Mapping[int, bytes]
-                      ) -> tuple[int, tuple[float, float, float]] | None:
-    """(step, the state [heading, north, east] at its end) when `e` says the vehicle accepted
-    a gateway contingency step of one of our plans (`epochs`: our Epoch payloads by segment
-    seq), else None. Contingency step i after planner segment p (link seq p × 1024 + i) drives
-    to the i-th state after the root of p's epoch (its path, then its terminal), as the
-    gateway's `core.segments.SegmentBook.next_contingency` does."""
+                      ) -> list[tuple[int, tuple[float, float, float]]]:
+    """[(step, the state [heading, north, east] at its end)] of the contingency steps the
+    vehicle drives when `e` says it accepted contingency step i of one of our plans
+    (`epochs`: our Epoch payloads by segment seq): steps 1..i of that plan (the gateway
+    sends them in order), else []. Contingency step i after planner segment p (link seq
+    p × 1024 + i) drives to the i-th state after the root of p's epoch (its path, then its
+    terminal), as the gateway's `core.segments.SegmentBook.next_contingency` does."""
     m = _CONTINGENCY.search(e.detail or "")
     if e.kind != "segment_accepted" or e.seq is not None or e.step is None or m is None:
-        return None
+        return []
     p, i = split_link_seq(int(m.group(1)))
     if i < 1 or p not in epochs:
-        return None
+        return []
     ep = msg.Epoch.decode(epochs[p])
     states = [*ep.path, *(ep.terminal if ep.terminal is not None else ())]
     if len(states) <= i or int(ep.step) + i != e.step:
-        return None
-    h, n, east = map(float, states[i])
-    return int(e.step), (h, n, east)
+        return []
+    return [(int(ep.step) + j, tuple(map(float, states[j]))) for j in range(1, i + 1)]
