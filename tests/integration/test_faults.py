@@ -365,9 +365,9 @@ def check_segments(log: dict, *, complete_log: bool = True,
         assert by_seq.setdefault(m["seq"], m) == m, f"segment seq {m['seq']} reused"
     seqs = sorted(by_seq)
     steps = [by_seq[q]["step"] for q in seqs]
-    if complete_log:
+    if complete_log and not contingency_ok:
         assert steps == list(range(STEPS)), f"steps per seq {steps}: a step planned twice"
-    else:   # the logger's own outage is a hole in the log
+    else:   # the logger's own outage is a hole in the log; the contingency's steps (real time)
         assert steps == sorted(set(steps)) and set(steps) <= set(range(STEPS)), steps
     events = [m for _, m in log[f"{V}/vehicle/event"]]
     reached_msgs = [m for m in events if m["kind"] == "segment_reached"]
@@ -376,7 +376,7 @@ def check_segments(log: dict, *, complete_log: bool = True,
     # duplicate report, not a segment driven twice. Distinct arrivals must be unique.
     arrivals: list[tuple] = []
     for m in reached_msgs:
-        a = (m["seq"], m["t"], m.get("north"), m.get("east"))
+        a = (m.get("seq"), m["t"], m.get("north"), m.get("east"))     # a contingency: none
         if a not in arrivals:
             arrivals.append(a)
     reached = [a[0] for a in arrivals if a[0] is not None or not contingency_ok]

@@ -16,15 +16,13 @@ produced, not against a fault-free run:
   accepted once and never stale (test_faults.check_segments / check_hold);
 - every retained sample is in the log.
 
-Known defects (reported, not hidden): when the planner falls behind the vehicle by more than
-its lead (one step, 1.9 s of wall time at x10: an outage, or a loaded machine), (1) the
-gateway's contingency drives the next steps and supersedes the planner's late segments, and
-the planner, which learns arrivals only of its own segments, never plans again; or (2) the
-planner's segment is stale before it is sent and the planner re-sends it forever. Either
-way the mission cannot complete. A case whose mission reaches no new step for STALL_S and
-shows one of these signatures in the gateway's log (DEFECTS) is stopped and reported as
-xfail with the evidence; a mission that completes (the contingency's steps allowed, each
-step once) is asserted in full, and so is every other outcome.
+When the planner falls behind the vehicle by more than its lead (one step, 1.9 s of wall
+time at x10: an outage, or a loaded machine), the gateway's contingency drives the next
+steps and supersedes the planner's late segments; the planner adopts those steps and takes
+over from the contingency's end (docs/design.md §6). A mission that reaches no new step for
+STALL_S is stopped and fails, naming the stall's signature in the gateway's log if it is
+there (DEFECTS: the defects this fixed); a mission that completes (the contingency's steps
+allowed, each step once) is asserted in full.
 """
 
 from __future__ import annotations
@@ -59,7 +57,7 @@ V = "auv/690"
 SERVICES = ["mapping", "planner", "navigation", "gateway", "logger", "router"]
 # the sim's clock jumps: test_realtime_faults_link.py (a sim switch, like the link drop)
 KILLS = [(s, "kill") for s in SERVICES]      # the SIGSTOPs: test_realtime_faults_stop.py
-# the known defects' signatures in the gateway's log, and what they mean
+# the signatures in the gateway's log of the stalls fixed in 0e169fd, and what they meant
 DEFECTS = {
     "superseded by the contingency": "the planner never plans again after the contingency "
                                      "superseded its segment",
@@ -74,8 +72,8 @@ DONE = re.compile(r"done in [\d.]+ s")
 def run_mission(out: Path, extra: list[str], inject) -> tuple[subprocess.Popen[str], str,
                                                                  accounting.BusWatch | None]:
     """Start the x10 mission, attach a bus watch once its router is up, run `inject(out)`,
-    and wait for the end. A mission that reaches no new step for STALL_S is stopped: xfail
-    if the gateway's log shows a known defect's signature (DEFECTS), else a failure."""
+    and wait for the end. A mission that reaches no new step for STALL_S is stopped and
+    fails (with a stall signature's evidence, DEFECTS, when the gateway's log has one)."""
     p = mission_popen(out, "--clock", CLOCK, *extra, timeout_s=240)
     watch = None
     try:
@@ -95,12 +93,12 @@ def run_mission(out: Path, extra: list[str], inject) -> tuple[subprocess.Popen[s
                 p.send_signal(signal.SIGTERM)
                 p.communicate(timeout=120)
                 found = [k for k in DEFECTS if k in text]
-                assert found, f"no step reached for {STALL_S:.0f} s ({injected})"
-                lines = [ln[24:] for ln in text.splitlines() if found[0] in ln
-                         or "contingency step" in ln]
-                pytest.xfail(f"known defect: {DEFECTS[found[0]]} ({injected}): "
-                             f"{lines[0]} ... {len(lines)} such gateway lines; no step "
-                             f"reached for {STALL_S:.0f} s after {n} of {STEPS}")
+                lines = [ln[24:] for ln in text.splitlines() if found and (
+                    found[0] in ln or "contingency step" in ln)]
+                pytest.fail(f"no step reached for {STALL_S:.0f} s after {n} of {STEPS} "
+                            f"({injected})" + (f"; {DEFECTS[found[0]]}: {lines[0]} ... "
+                                               f"{len(lines)} such gateway lines" if found
+                                               else ""))
             time.sleep(0.2)     # polling the bus watch and the mission's log files
         _, err = p.communicate(timeout=60)
     finally:

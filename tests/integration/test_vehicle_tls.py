@@ -71,8 +71,8 @@ def mission_file(path: Path, pki_dir: Path | None, **tables: dict) -> Path:
 
 def test_the_mission_runs_over_tls_with_the_right_certificates(stack_factory, pki):
     """Every service a process, the link TLS: a 3-step lockstep mission completes, each
-    planner segment accepted once. (The gateway's contingency is held off: a planner slowed
-    past 30 s by a loaded machine would otherwise make this a test of the contingency.)"""
+    step accepted once (a planner slowed past 30 s by a loaded machine is taken over by the
+    contingency and takes over again: test_contingency.py)."""
     steps = 3
     st = stack_factory({"vehicle": {"tls": True, "pki": str(pki["good"])},
                         "mission": {"steps": steps}, "planner": {"kind": "lawnmower"}})
@@ -82,8 +82,7 @@ def test_the_mission_runs_over_tls_with_the_right_certificates(stack_factory, pk
         for name in ("mapping", "navigation"):
             st.start(name)
         st.start("sim", "sim", ["--listen-tcp", f"127.0.0.1:{sim_port}"])
-        st.start("gateway", extra=["--vehicle", f"127.0.0.1:{sim_port}",
-                                   "--contingency-after", "600"])
+        st.start("gateway", extra=["--vehicle", f"127.0.0.1:{sim_port}"])
         st.start("planner")
         w.until(lambda: "mission_complete" in w.events, 240, "mission_complete")
         w.until(lambda: w.sim.get("segment_accepted", 0) >= steps, 20, "the sim's count")
