@@ -139,6 +139,8 @@ def check_realtime(out: Path, err: str, watch: accounting.BusWatch | None,
     logged = sorted({m["seq"] for _, m in log[f"{V}/map/samples"]})
     assert logged == list(range(1, len(logged) + 1)) and len(logged) >= s["samples"], \
         f"samples missing from the log: {sorted(set(range(1, s['samples'] + 1)) - set(logged))}"
+    if watch is not None:   # the events the log missed (a logger or router outage)
+        log[f"{V}/vehicle/event"] += [(0, m) for m in watch.events]
     seg = check_segments(log, complete_log=complete_log, contingency_ok=True)
     hold = check_hold(log)
     return {"summary": s, "sound": sound, "live": live, "seg": seg, "hold": hold, "log": log}
