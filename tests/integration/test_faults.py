@@ -298,10 +298,11 @@ def check_hold(log: dict) -> dict[str, float]:
     ev = vehicle_events(log)
     h["holds"] = sum(m["kind"] == "hold" for m in ev)
     h["hold_reasons"] = sorted({m.get("detail") or "" for m in ev if m["kind"] == "hold"})
-    assert not [m for m in ev if m["kind"] == "loiter"], "the vehicle loitered"
-    # the sim's loiter count up to the mission's end (real time: after the final segment
-    # the vehicle holds, and loiters HOLD_S later while the services are being stopped)
+    # loiters up to the mission's end (real time: after the final segment the vehicle
+    # holds, and loiters HOLD_S later while the services are being stopped)
     end = max([m["t"] for m in ev if m["kind"] == "segment_reached"], default=None)
+    assert not [m for m in ev if m["kind"] == "loiter" and (
+        end is None or m["t"] < end + HOLD_S)], "the vehicle loitered"
     hbs = [hb.get("counters") or {} for _, hb in heartbeats(log, "sim")
            if end is None or hb.get("t") is None or hb["t"] < end + HOLD_S]
     assert (hbs[-1] if hbs else sim).get("loiters", 0) == 0, sim
