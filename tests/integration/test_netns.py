@@ -205,10 +205,7 @@ def test_shore_in_its_own_namespace_follows_a_mission_over_a_lossy_slow_link(tmp
     board = [("logger", "services.logger", ["--out", str(out)]),
              ("mapping", "services.mapping", []), ("navigation", "services.navigation", []),
              ("sim", "sim", ["--listen-tcp", "127.0.0.1:5760"]),
-             # (no contingency: a planner slowed past 30 s by a loaded machine would
-             # otherwise make this a test of the contingency)
-             ("gateway", "services.gateway", ["--vehicle", "127.0.0.1:5760",
-                                              "--contingency-after", "600"]),
+             ("gateway", "services.gateway", ["--vehicle", "127.0.0.1:5760"]),
              ("planner", "services.planner", [])]
     net = Net()
     procs: dict[str, subprocess.Popen[bytes]] = {}
