@@ -9,12 +9,14 @@ SEED    ?= 0
 CLOCK   ?= lockstep
 OUT     ?=
 
-.PHONY: setup mission test unit contract integration bench lint terrain clean help \
+
+.PHONY: setup mission test test-long unit contract integration bench lint terrain clean help \
 	docker-setup base-image image compose-test soak hog iproute2
 
 help:
 	@echo "make mission   set up and run a simulated mission (PLANNER=$(PLANNER) STEPS=$(STEPS) SEED=$(SEED) CLOCK=$(CLOCK))"
-	@echo "make test      set up and run every test (unit, contract, integration)"
+	@echo "make test      set up and run the tests (unit, contract, integration) but the long ones"
+	@echo "make test-long the long acceptance cases (MAVLink missions, the real-time fault matrix)"
 	@echo "make bench     run the benchmarks and print their figures"
 	@echo "make soak      the chaos soak: a 1,000-step x50 mission with random faults (SOAK_ARGS=...)"
 	@echo "make hog       keep HOG=2 CPU cores busy (to run the tests on a loaded machine)"
@@ -49,7 +51,12 @@ mission: $(STAMP)
 # two workers (pytest-xdist), a test file at a time each: the integration tests mostly wait
 # on their processes, and a file's tests may share one stack or mission (module fixtures)
 test: $(STAMP) $(CHROMIUM) iproute2
-	$(VPY) -m pytest -q -n 2 --dist loadfile tests
+	$(VPY) -m pytest -q -n 2 --dist loadfile -m "not long" tests
+
+# the long acceptance cases (the MAVLink missions, the real-time fault matrix: about 25 min
+# with two workers); CI runs them after make test
+test-long: $(STAMP) $(CHROMIUM) iproute2
+	$(VPY) -m pytest -q -n 2 --dist loadfile -m long tests
 
 unit: $(STAMP)
 	$(VPY) -m pytest -q tests/unit

@@ -21,6 +21,9 @@ from mcap.reader import make_reader
 
 from .conftest import mission_popen
 
+# the long acceptance cases: `make test-long` (CI runs it after `make test`)
+pytestmark = [pytest.mark.integration, pytest.mark.long]
+
 STEPS, SEED = 30, 4
 ARGS = ["--planner", "lawnmower", "--steps", str(STEPS), "--seed", str(SEED)]
 V = "auv/690"

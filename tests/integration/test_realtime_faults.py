@@ -51,6 +51,9 @@ from .test_faults import (
     wait_for,
 )
 
+# the long acceptance cases: `make test-long` (CI runs it after `make test`)
+pytestmark = [pytest.mark.integration, pytest.mark.long]
+
 CLOCK = "x10"
 STOP_S = 3.0        # past the 2 s zenoh lease; 30 s of vehicle time, under the 60 s hold
 V = "auv/690"

@@ -17,6 +17,9 @@ from isobath import procs
 from .test_faults import LINK_STEP, LinkProxy, check_link_fault
 from .test_realtime_faults import check_realtime, run_mission
 
+# the long acceptance cases: `make test-long` (CI runs it after `make test`)
+pytestmark = [pytest.mark.integration, pytest.mark.long]
+
 PAUSE_S = 4.0
 DROP_S = 2.0
 HALF_STEP_T = 30.0 / 1.6 / 2     # half a segment's driving time (vehicle s): 30 m at 1.6 m/s

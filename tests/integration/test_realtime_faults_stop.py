@@ -8,6 +8,9 @@ import pytest
 
 from .test_realtime_faults import SERVICES, measured_defect, process_fault
 
+# the long acceptance cases: `make test-long` (CI runs it after `make test`)
+pytestmark = [pytest.mark.integration, pytest.mark.long]
+
 
 @pytest.mark.parametrize("service", [measured_defect(
     "navigation", "measured 2026-12-18: SIGSTOP of navigation 3 s at x10 lost 303 of 1,860 "
