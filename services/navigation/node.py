@@ -62,6 +62,7 @@ class NavigationNode:
         self.catch_up.logger_alive = alive
 
     def on_input(self, key: str, payload: bytes) -> None:
+        self._turn()
         if not self.catch_up.hold((key, payload)):
             self._process(key, payload)
 
@@ -79,7 +80,15 @@ class NavigationNode:
         for p in out:
             self.pub.put(p)
 
+    def _turn(self) -> None:
+        """A loop that stood still (frozen past the zenoh lease) may have lost live input:
+        it catches up from the logger again, as when starting."""
+        if (gap := self.catch_up.turn(time.monotonic())) is not None:
+            log.warning("the loop stood still %.1f s: catching up from the logger", gap)
+            self.rt.count("frozen_catch_ups")
+
     def tick(self) -> None:
+        self._turn()
         if not self.catch_up.active:
             return
         now = time.monotonic()
@@ -101,14 +110,17 @@ class NavigationNode:
                     return
                 log.error("the logger did not answer: starting from live data only")
                 self.rt.count("replay_failed")
-        held = self.catch_up.finish()
+        held = self.catch_up.finish(time.monotonic())
         for key, payload in held:   # duplicates of the replay are dropped
             self._process(key, payload)
         if held:
             self.rt.count("buffered_while_catching_up", len(held))
 
     def _replay(self) -> bool:
-        """Rebuild from the logger's record; False if it did not answer (retried)."""
+        """Rebuild from the logger's record; False if it did not answer (retried). Live
+        (frozen): the batches published after the logger's last may have been lost with
+        the session, they go again first; then the record from REPLAY_MARGIN_S before the
+        last nav (the stream drops what it had)."""
         v, session = self.vehicle, self.rt.session
         head = query_recent(session, v, [], last=[keys.soundings(v)], timeout=REPLAY_TIMEOUT_S)
         if head is None:
@@ -116,6 +128,12 @@ class NavigationNode:
         last = head.last.get(keys.soundings(v))
         last_t = None if last is None else msg.Soundings.decode(last).t
         since = -math.inf if last_t is None else last_t - REPLAY_MARGIN_S
+        if (t := self.stream.vehicle_time) is not None:
+            again = self.stream.history_after(-math.inf if last_t is None else last_t).batches
+            for b in again:
+                self.pub.put(b)
+            self.rt.count("unlogged_republished", len(again))
+            last_t, since = None, t - REPLAY_MARGIN_S
         rec = query_recent(session, v, list(self.classes), since=since,
                            timeout=REPLAY_TIMEOUT_S)
         if rec is None:

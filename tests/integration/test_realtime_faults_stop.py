@@ -6,16 +6,12 @@ from __future__ import annotations
 
 import pytest
 
-from .test_realtime_faults import SERVICES, measured_defect, process_fault
+from .test_realtime_faults import SERVICES, process_fault
 
 # the long acceptance cases: `make test-long` (CI runs it after `make test`)
 pytestmark = [pytest.mark.integration, pytest.mark.long]
 
 
-@pytest.mark.parametrize("service", [measured_defect(
-    "navigation", "measured 2026-12-18: SIGSTOP of navigation 3 s at x10 lost 303 of 1,860 "
-    "DVL pings (no soundings batch in the log or on the bus): navigation replays what it "
-    "missed from the logger after a restart, not after a stall past its zenoh lease"),
-    *[s for s in SERVICES if s != "navigation"]])
+@pytest.mark.parametrize("service", SERVICES)
 def test_sigstop_on_a_realtime_clock(tmp_path, service):
     process_fault(tmp_path, service, "stop")

@@ -29,6 +29,9 @@ REPLAY_RETRY_S = 0.5
 REPLAY_GIVE_UP_S = 10.0
 #: no logger token visible this long after start: there is none, go live without a replay
 LOGGER_WAIT_S = 2.0
+#: a loop that stood still longer (a SIGSTOP, a stall) may have lost input: half the zenoh
+#: lease (2 s), past which the bus drops a silent session and what was sent meanwhile
+FROZEN_S = 1.0
 #: a stamp more than this (vehicle s, or pings) past its stream's last is held (§4.1)
 AHEAD_S, AHEAD_PINGS = 10.0, 1000
 #: degraded: moving this long (vehicle s) without a sounding (or outliers: `Persistent`)
@@ -190,7 +193,9 @@ class CatchUp:
     has discovered the logger reaches nobody), again at most every REPLAY_RETRY_S while it
     does not answer; NO_LOGGER when no token showed up within LOGGER_WAIT_S of `start`; WAIT
     otherwise. `gave_up(now)`: an unanswered replay is not tried again REPLAY_GIVE_UP_S
-    after `start`.
+    after `start`. `turn(now)`, at each turn of the node's loop: a live navigation whose
+    loop stood still past FROZEN_S catches up again (what it already processed is dropped
+    as a duplicate by the stream).
     """
 
     def __init__(self, start: float) -> None:
@@ -199,6 +204,15 @@ class CatchUp:
         self.logger_alive = False
         self.held: list[Any] = []
         self._tried: float | None = None
+        self._turn = start
+
+    def turn(self, now: float) -> float | None:
+        """The loop came round at `now`: how long it stood still if that starts a catch-up."""
+        gap, self._turn = now - self._turn, now
+        if self.active or gap <= FROZEN_S:
+            return None
+        self.active, self.start, self._tried = True, now, None
+        return gap
 
     def hold(self, item: Any) -> bool:
         """Keep a live input while catching up (True), or not: live, process it now."""
@@ -217,8 +231,8 @@ class CatchUp:
     def gave_up(self, now: float) -> bool:
         return now - self.start > REPLAY_GIVE_UP_S
 
-    def finish(self) -> list[Any]:
-        """Live from now on: the inputs held meanwhile, in arrival order."""
-        self.active = False
+    def finish(self, now: float = -math.inf) -> list[Any]:
+        """Live from `now` on: the inputs held meanwhile, in arrival order."""
+        self.active, self._turn = False, max(self._turn, now)
         held, self.held = self.held, []
         return held
