@@ -368,7 +368,11 @@ def check_segments(log: dict, *, complete_log: bool = True,
     steps = [by_seq[q]["step"] for q in seqs]
     if complete_log and not contingency_ok:
         assert steps == list(range(STEPS)), f"steps per seq {steps}: a step planned twice"
-    else:   # the logger's own outage is a hole in the log; the contingency's steps (real time)
+    else:   # the logger's own outage is a hole in the log; the contingency's steps and the
+        # planner segments it superseded, planned again from its end (real time)
+        sup = {m.get("seq") for _, m in log[f"{V}/vehicle/event"] if contingency_ok
+               and m["kind"] == "segment_rejected" and "superseded" in (m.get("detail") or "")}
+        steps = [by_seq[q]["step"] for q in seqs if q not in sup]
         assert steps == sorted(set(steps)) and set(steps) <= set(range(STEPS)), steps
     events = [m for _, m in log[f"{V}/vehicle/event"]]
     reached_msgs = [m for m in events if m["kind"] == "segment_reached"]

@@ -90,7 +90,7 @@ def run_mission(out: Path, extra: list[str], inject) -> tuple[subprocess.Popen[s
         while p.poll() is None:
             if (n := watch.steps_reached()) != progress[0]:
                 progress = (n, time.monotonic())
-            elif time.monotonic() - progress[1] > STALL_S:
+            elif n < STEPS and time.monotonic() - progress[1] > STALL_S:   # (then: the report)
                 # no step for STALL_S: a known defect's signature, or a failure
                 text = gw_log.read_text(errors="replace")
                 p.send_signal(signal.SIGTERM)

@@ -156,10 +156,12 @@ def test_late_segment_superseded_then_the_planner_takes_over_from_the_contingenc
     assert cont.step == 1 and cont.seq is None
     loop.events_to_planner()
     # the contingency's end is the second state of epoch 0's plan (path, then terminal);
-    # the superseded epoch 1 is dropped, to be planned again with it
+    # the superseded epoch 1 is dropped, to be planned again with it, unless it went there
+    # too (then its next segment, from there, is the gateway's takeover)
     ep0 = m.Epoch.decode(loop.rh.epoch_payloads[1])
     states0 = [*ep0.path, *(ep0.terminal if ep0.terminal is not None else ())]
-    assert loop.rh.taken == {1: tuple(states0[1])} and loop.rh.next_epoch == 1
+    moved = math.dist(late.end, states0[1][1:]) > 1.0
+    assert loop.rh.taken == {1: tuple(states0[1])} and loop.rh.next_epoch == (1 if moved else 2)
     assert (cont.north, cont.east) == pytest.approx(tuple(states0[1][1:]))
     assert loop.rh.pending_segment() is None        # the superseded segment is not re-sent
     loop.run_to_end()
@@ -168,7 +170,7 @@ def test_late_segment_superseded_then_the_planner_takes_over_from_the_contingenc
     assert [s for _, s, _ in loop.driven] == list(range(steps))
     assert [c for _, _, c in loop.driven] == [False, True] + [False] * (steps - 2)
     assert [e.step for e in loop.bus if e.kind == "mission_complete"] == [steps - 1]
-    assert loop.rh.states[2] == tuple(states0[1])
+    assert math.dist(loop.rh.states[2][1:], states0[1][1:]) <= 1.0
     segs = [loop.rh.segments[q] for q in sorted(loop.rh.segments)]
     assert late in segs and len(loop.rh.bounds) == steps and loop.rh.done
     for k in range(steps):

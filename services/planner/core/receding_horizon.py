@@ -214,10 +214,10 @@ class RecedingHorizon:
                           a_before=self.a_before[k])
 
     def adopt(self, k: int, state: tuple[float, float, float]) -> None:
-        """The contingency drove step k to `state`: epochs planned for step k on (their
-        segments superseded) are dropped, epoch k is planned again with that next state."""
+        """The contingency drove step k to `state`: epochs planned for step k on, unless
+        from there (≤ 1 m: the gateway takes them), are dropped, k planned again so."""
         self.taken[k] = state
-        if k < len(self.epochs):
+        if k < len(self.epochs) and math.dist(self.states[k + 1][1:], state[1:]) > 1.0:
             del self.epochs[k:], self.states[k + 1:]
             self.lawnmower_values = {j: v for j, v in self.lawnmower_values.items() if j < k}
             self.a_before = {j: v for j, v in self.a_before.items() if j < k}
