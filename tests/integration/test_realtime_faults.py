@@ -179,9 +179,6 @@ def measured_defect(service: str, what: str):
     return pytest.param(service, marks=pytest.mark.xfail(raises=AssertionError, reason=what))
 
 
-@pytest.mark.parametrize("service", [measured_defect(
-    "router", "measured 2026-12-18 (load ~10): the vehicle loitered (t=211.2 s, hold time "
-    "over) after kill -9 of the router at x10: without a segment past the 60 s hold"),
-    *[s for s in SERVICES if s != "router"]])
+@pytest.mark.parametrize("service", SERVICES)
 def test_kill_on_a_realtime_clock(tmp_path, service):
     process_fault(tmp_path, service, "kill")
