@@ -41,7 +41,7 @@ OUT_OF_RANGE = {
     ("planner", "deadline_s"): 0.0, ("planner", "exploration"): -0.1,
     ("planner", "sample_delay_s"): -3.0,
     ("vehicle", "start"): [1.0, 2.0], ("vehicle", "speed"): 0.0, ("vehicle", "depth"): -2.0,
-    ("vehicle", "tls"): "yes",
+    ("vehicle", "tls"): "yes", ("vehicle", "link"): "serial", ("vehicle", "mavlink_system"): 0,
     ("sim", "clock"): "x0", ("sim", "dvl_rate"): 0.0, ("sim", "janus_deg"): 90.0,
     ("sim", "azimuths_deg"): [45.0, 135.0, 225.0], ("sim", "seed"): -1,
     ("sim", "max_range"): 0.0, ("sim", "range_noise"): -0.05, ("sim", "nav_drift"): -1.0,
@@ -57,7 +57,7 @@ OUT_OF_RANGE = {
     ("sensor", "tilt_deg"): -1.0, ("sensor", "tilt_azimuth_deg"): 400.0,
 }
 ANY_STRING = {("mission", "name"), ("sim", "terrain"), ("mapping", "journal"),
-              ("vehicle", "pki")}
+              ("vehicle", "pki"), ("vehicle", "mavlink")}
 REQUIRED = {("area", "polygon"), ("prior", "line"), ("vehicle", "start")}
 
 
