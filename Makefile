@@ -54,7 +54,7 @@ test: $(STAMP) $(CHROMIUM) iproute2
 	$(VPY) -m pytest -q -n 2 --dist loadfile -m "not long" tests
 
 # the long acceptance cases (the MAVLink missions, the real-time fault matrix: about 25 min
-# with two workers); CI runs them after make test
+# with two workers); not yet in .ci/run (no whole run of them has passed yet)
 test-long: $(STAMP) $(CHROMIUM) iproute2
 	$(VPY) -m pytest -q -n 2 --dist loadfile -m long tests
 

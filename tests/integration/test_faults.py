@@ -212,10 +212,13 @@ class LinkProxy:
         self.ls.close()
 
 
-def wait_for(pred, timeout: float, what: str) -> None:
+def wait_for(pred, timeout: float, what: str, proc: subprocess.Popen | None = None) -> None:
+    """Poll `pred` until `timeout`; fail at once if the mission `proc` exited meanwhile."""
     deadline = time.monotonic() + timeout
     while not pred():
         assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        assert proc is None or proc.poll() is None, \
+            f"the mission exited ({proc.returncode}) before {what}"
         time.sleep(0.02)   # polling files the mission writes, not a readiness sleep
 
 
@@ -441,14 +444,14 @@ def fmt(d: dict[str, Any], names: list[str]) -> str:
     return ", ".join(f"{n}={d[n]}" for n in names if d.get(n))
 
 
-def inject_process_fault(out: Path, service: str, how: str,
-                         stop_s: float = STOP_S) -> tuple[str, int]:
+def inject_process_fault(out: Path, service: str, how: str, stop_s: float = STOP_S,
+                         proc: subprocess.Popen | None = None) -> tuple[str, int]:
     """Wait for epoch TRIGGER_EPOCH, then kill -9 or SIGSTOP/SIGCONT (`stop_s`) the
     service(s). Returns what was done and when (wall ns)."""
     pids_file, planner_log = out / "pids.json", out / "logs" / "planner.log"
     wait_for(lambda: pids_file.exists() and planner_log.exists()
              and f"epoch {TRIGGER_EPOCH}:" in planner_log.read_text(errors="replace"),
-             MISSION_WALL_S, f"epoch {TRIGGER_EPOCH}")
+             MISSION_WALL_S, f"epoch {TRIGGER_EPOCH}", proc)
     pids = json.loads(pids_file.read_text())
     pid = pids[service.split(",")[0]]
     t_fault_ns = time.time_ns()
@@ -536,7 +539,7 @@ def test_fault_mid_mission(runs, fault):
     try:
         t_fault_ns = time.time_ns()
         if not link:
-            injected, t_fault_ns = inject_process_fault(out, service, how)
+            injected, t_fault_ns = inject_process_fault(out, service, how, proc=p)
         _, err = p.communicate(timeout=MISSION_WALL_S + 100)
     finally:
         if p.poll() is None:

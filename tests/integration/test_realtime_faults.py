@@ -80,11 +80,11 @@ def run_mission(out: Path, extra: list[str], inject) -> tuple[subprocess.Popen[s
     p = mission_popen(out, "--clock", CLOCK, *extra, timeout_s=240)
     watch = None
     try:
-        wait_for(lambda: (out / "pids.json").exists(), 180, "the mission's services")
+        wait_for(lambda: (out / "pids.json").exists(), 180, "the mission's services", p)
         watch = accounting.BusWatch(accounting.router_endpoint(
             json.loads((out / "pids.json").read_text())["router"]),
             mcfg.load(out / "mission.toml").mission.vehicle)
-        injected = inject(out) if inject else "link fault (see the relay)"
+        injected = inject(out, p) if inject else "link fault (see the relay)"
         gw_log = out / "logs" / "gateway.log"
         progress = (0, time.monotonic())
         while p.poll() is None:
@@ -151,8 +151,8 @@ def check_realtime(out: Path, err: str, watch: accounting.BusWatch | None,
 
 def process_fault(tmp_path: Path, service: str, how: str) -> None:
     out = tmp_path / f"{how}-{service}"
-    p, err, watch = run_mission(out, [], lambda o: inject_process_fault(o, service, how,
-                                                                        STOP_S)[0])
+    p, err, watch = run_mission(out, [], lambda o, proc: inject_process_fault(
+        o, service, how, STOP_S, proc)[0])
     assert p.returncode == 0, err[-5000:]
     r = check_realtime(out, err, watch, complete_log=service != "logger")
     restarts = r["summary"]["restarts"]
